@@ -1,0 +1,220 @@
+"""Goal-conditioned RL with an R-network (Sec. 3.2, 3.3 Eq. 4, 3.4 Eq. 5/6, 4.1; Algorithm 1).
+
+A UVFA Q-network Q(s, a, g) learns goal reaching with the intrinsic reward
+r_g(s') = 1[s' reached g], the episode ending when g is reached or the environment
+terminates, so that V_g(s) = max_a Q(s, a, g) = E[gamma^T] (Sec. 3.2). An R-network
+R(s, a, g) learns, by on-policy TD evaluation (Eq. 4), the discounted *external*
+return R_g(s) collected by pi_g on the way to g. Both bootstrap from a TD3-style
+clipped Double-DQN target against maximisation bias (Sec. 3.4, Eq. 6).
+
+The standard-RL baseline of Sec. 4.2 is the same agent with an all-zero goal, the
+external reward and no R-network: it goes through the same `Agent.update`.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from mlp import MLP, Adam, polyak
+from replay import store_episode
+
+
+@dataclass
+class Config:
+    """Hyperparameters; the defaults are the paper's (Sec. 4.1) unless noted."""
+    gamma: float = 0.99                 # discount, also the planner's (Appendix B)
+    hidden: tuple = (400, 300)          # "two-layer ... 400, 300 neurons", as TD3
+    lr: float = 1e-3                    # Adam, fixed
+    batch_size: int = 32                # one TD update per environment step
+    tau: float = 5e-3                   # Polyak rate of the target networks
+    epsilon: float = 0.05               # epsilon-greedy exploration while collecting
+    goal_d: tuple = (1.0, 10.0)         # g = s + d delta z, d ~ Unif[1, 10]
+    her_k: int = 10                     # HER window K (Algorithm 1; not given in the paper)
+    her_p_keep: float = 0.5             # "on-policy and off-policy transitions with equal probability"
+    clipped: bool = True                # TD3-style target (Eq. 6) and planner (Eq. 7); False: Eq. 5/3
+    buffer_size: int = 1_000_000        # replay capacity (not given in the paper)
+    delta_steps: int = 2000             # random-action steps to measure delta (Sec. 4.1)
+
+
+# ---- goals (Sec. 4.1) ---------------------------------------------------------------
+
+def goal_scale(env, rng, steps=2000):
+    """delta_i: the average |s_{t+1,i} - s_{t,i}| under uniformly random actions."""
+    s, _ = env.reset(seed=int(rng.integers(2**31)))
+    env.action_space.seed(int(rng.integers(2**31)))
+    total, count = np.zeros_like(np.asarray(s, np.float64)), 0
+    for _ in range(steps):
+        s2, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        total += np.abs(np.asarray(s2, np.float64) - s)
+        count += 1
+        s = env.reset()[0] if terminated or truncated else s2
+    delta = total / count
+    if not np.all(delta > 0):
+        raise ValueError(f"state components {np.flatnonzero(delta <= 0).tolist()} never change "
+                         "under random actions: cannot scale goals by them")
+    return delta.astype(np.float32)
+
+
+def sample_goal(s, delta, rng, d_range=(1.0, 10.0)):
+    """g = s + d * delta * z, with d ~ Unif[d_range] shared by all components, z ~ N(0, I)."""
+    d = rng.uniform(*d_range)
+    return (s + d * delta * rng.standard_normal(np.shape(s))).astype(np.float32)
+
+
+def reached(s, g, delta):
+    """The reach test 1[ sum_i ((s_i - g_i) / delta_i)^2 <= 1 ], over any leading batch shape."""
+    return np.sum(np.square((np.asarray(s) - g) / delta), axis=-1) <= 1.0
+
+
+# ---- the agent (Algorithm 1, update step) -----------------------------------------
+
+class TDNet:
+    """An online network, its slowly-updated target copy and the online network's Adam."""
+
+    def __init__(self, sizes, rng, lr):
+        self.online = MLP(sizes, rng)
+        self.target = self.online.copy()
+        self.opt = Adam(self.online.params, lr=lr)
+
+    def step(self, out, cache, a, y, weight=None):
+        """One Adam step on mean_i w_i (y_i - net(x_i)[a_i])^2, given the forward pass
+        (out, cache) of the batch x; returns the loss."""
+        B = len(a)
+        rows = np.arange(B)
+        err = out[rows, a] - y
+        w = np.ones_like(err) if weight is None else weight
+        dy = np.zeros_like(out)
+        dy[rows, a] = (2.0 / B) * w * err
+        self.opt.step(self.online.backward(cache, dy))
+        return float(np.mean(w * np.square(err)))
+
+
+def bootstrap(next_online, next_target, a_next, clipped):
+    """The value of the next state in the TD target: min(Q(s', a'), Q'(s', a')) with
+    clipping (Eq. 6), the target network's Q'(s', a') without (Eq. 5)."""
+    rows = np.arange(len(a_next))
+    if clipped:
+        return np.minimum(next_online[rows, a_next], next_target[rows, a_next])
+    return next_target[rows, a_next]
+
+
+class Agent:
+    """Q(s, a, g) and R(s, a, g) as UVFAs on concat(s, g), each with a target network.
+
+    With `goal_conditioned=False` this is the standard-RL baseline of Sec. 4.2: the
+    same Q-network fed an all-zero goal, learning the external reward, no R-network.
+    """
+
+    def __init__(self, state_dim, n_actions, cfg, rng, goal_conditioned=True):
+        self.cfg, self.state_dim, self.n_actions = cfg, state_dim, n_actions
+        self.goal_conditioned = goal_conditioned
+        sizes = (2 * state_dim, *cfg.hidden, n_actions)
+        self.Q = TDNet(sizes, rng, cfg.lr)
+        self.R = TDNet(sizes, rng, cfg.lr) if goal_conditioned else None
+
+    def q_values(self, s, g):
+        """Q(s, ., g) for a batch (or one) of states and goals."""
+        return self.Q.online(np.concatenate(np.broadcast_arrays(*np.atleast_2d(s, g)), axis=-1))
+
+    def act(self, s, g, rng=None, epsilon=0.0):
+        """pi_g(s) = argmax_a Q(s, a, g); with probability epsilon a uniform action."""
+        if epsilon > 0 and rng.random() < epsilon:
+            return int(rng.integers(self.n_actions))
+        return int(np.argmax(self.q_values(s, g)[0]))
+
+    def update(self, batch):
+        """The update step of Algorithm 1 on one minibatch; returns the losses.
+
+        a' = argmax_b Q(s', b, g)                       (argmax_b Q'(s', b, g) unclipped)
+        y_Q = r_g + gamma (1 - d) min(Q(s', a', g), Q'(s', a', g))      (Eq. 6; Eq. 5)
+        y_R = r   + gamma (1 - d) min(R(s', a', g), R'(s', a', g))      (Eq. 4 with Eq. 6)
+        d = 1[terminated or r_g = 1];  L_R only where a = pi_g(s) (on-policy, Eq. 4).
+        """
+        cfg = self.cfg
+        s, a, s2 = batch["s"], batch["a"], batch["s2"]
+        g = batch["g"] if self.goal_conditioned else np.zeros_like(s)
+        B = len(a)
+        x_both = np.concatenate([np.concatenate([s, g], 1), np.concatenate([s2, g], 1)])
+        if self.goal_conditioned:
+            reward, done = batch["r_g"], batch["terminated"] | (batch["r_g"] == 1)
+        else:
+            reward, done = batch["r"], batch["terminated"]
+        not_done = cfg.gamma * (1.0 - done.astype(np.float32))
+
+        q_both, q_cache = self.Q.online.forward(x_both)
+        q, q_next = q_both[:B], q_both[B:]
+        q_next_target = self.Q.target(x_both[B:])
+        a_next = np.argmax(q_next if cfg.clipped else q_next_target, axis=1)
+        y_q = reward + not_done * bootstrap(q_next, q_next_target, a_next, cfg.clipped)
+        losses = {"loss_q": self.Q.step(q, [c[:B] for c in q_cache], a, y_q)}
+        if self.R is not None:
+            r_both, r_cache = self.R.online.forward(x_both)
+            r_next_target = self.R.target(x_both[B:])
+            y_r = batch["r"] + not_done * bootstrap(r_both[B:], r_next_target, a_next, cfg.clipped)
+            on_policy = (a == np.argmax(q, axis=1)).astype(np.float32)
+            losses["loss_r"] = self.R.step(r_both[:B], [c[:B] for c in r_cache], a, y_r, on_policy)
+        for net in (self.Q, self.R) if self.R is not None else (self.Q,):
+            polyak(net.target, net.online, cfg.tau)
+        return losses
+
+
+# ---- data collection (Algorithm 1, episode loop) ------------------------------------
+
+def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True):
+    """One goal episode of Algorithm 1: reset, sample g, run epsilon-greedy pi_g until g is
+    reached or the episode ends (or `max_steps`), an update after every step; then
+    relabel and store. Returns (steps, reached_goal)."""
+    cfg = agent.cfg
+    s, _ = env.reset(seed=int(rng.integers(2**31)))
+    s = np.asarray(s, np.float32)
+    g = sample_goal(s, delta, rng, cfg.goal_d)
+    states, actions, rewards, terminals = [s], [], [], []
+    while True:
+        a = agent.act(s, g, rng, cfg.epsilon)
+        s, r, terminated, truncated, _ = env.step(a)
+        s = np.asarray(s, np.float32)
+        states.append(s), actions.append(a), rewards.append(r), terminals.append(terminated)
+        if learn and len(buffer) >= cfg.batch_size:
+            agent.update(buffer.sample(cfg.batch_size, rng))
+        hit = bool(reached(s, g, delta))
+        if hit or terminated or truncated or (max_steps is not None and len(actions) >= max_steps):
+            break
+    store_episode(buffer, states, actions, rewards, terminals, g, cfg.her_k, rng,
+                  lambda s_, g_: reached(s_, g_, delta))
+    return len(actions), hit
+
+
+def dqn_episode(env, agent, buffer, rng, max_steps=None, learn=True):
+    """One episode of the standard-RL baseline (Sec. 4.2): epsilon-greedy on Q(s, ., 0),
+    each transition stored at once, one update per step. Returns (steps, return)."""
+    cfg = agent.cfg
+    s, _ = env.reset(seed=int(rng.integers(2**31)))
+    s = np.asarray(s, np.float32)
+    zero = np.zeros_like(s)
+    steps, ret = 0, 0.0
+    while True:
+        a = agent.act(s, zero, rng, cfg.epsilon)
+        s2, r, terminated, truncated, _ = env.step(a)
+        s2 = np.asarray(s2, np.float32)
+        buffer.add(s[None], [a], [r], [0.0], s2[None], zero[None], [terminated])
+        if learn and len(buffer) >= cfg.batch_size:
+            agent.update(buffer.sample(cfg.batch_size, rng))
+        steps, ret, s = steps + 1, ret + r, s2
+        if terminated or truncated or (max_steps is not None and steps >= max_steps):
+            return steps, ret
+
+
+def gc_return(env, agent, delta, rng, episodes):
+    """Mean discounted goal-conditioned return E[gamma^T] of greedy pi_g (no epsilon),
+    from reset states with goals sampled as in training (Fig. 1a/1b)."""
+    total = 0.0
+    for _ in range(episodes):
+        s, _ = env.reset(seed=int(rng.integers(2**31)))
+        g = sample_goal(np.asarray(s, np.float32), delta, rng, agent.cfg.goal_d)
+        t, done = 0, False
+        while not done:
+            s, _, terminated, truncated, _ = env.step(agent.act(s, g))
+            t += 1
+            if reached(s, g, delta):
+                total += agent.cfg.gamma ** t
+            done = reached(s, g, delta) or terminated or truncated
+    return total / episodes

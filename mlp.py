@@ -1,0 +1,152 @@
+"""A hand-written ReLU MLP with Adam, in NumPy (the function approximator of Sec. 4.1).
+
+"Following [TD3], for the Q-network, R-network, and their target networks, we used a
+two-layer feed-forward neural network with 400, 300 neurons in each hidden layer.
+ReLU activation functions are applied after each layer except for the final output.
+The neural networks are optimized with Adam with a fixed learning rate of 1e-3 ...
+Target networks are updated after each TD-update with rate tau = 5e-3."
+
+All parameters of a network live in one flat array (`net.flat`); `net.params` are
+views `[W1, b1, W2, b2, ...]` into it, `W` shaped `(fan_in, fan_out)`. The gradients
+live likewise in `net.grad`. Adam and the Polyak update then run on one array each.
+"""
+import numpy as np
+
+
+class MLP:
+    """y = W_L relu(... relu(x W_1 + b_1) ...) + b_L, initialised like torch.nn.Linear."""
+
+    def __init__(self, sizes, rng, dtype=np.float32):
+        self.sizes = tuple(int(n) for n in sizes)
+        if len(self.sizes) < 2 or min(self.sizes) < 1:
+            raise ValueError(f"MLP sizes must be at least two positive layer widths, got {sizes}")
+        shapes = []
+        for fan_in, fan_out in zip(self.sizes[:-1], self.sizes[1:]):
+            shapes += [(fan_in, fan_out), (fan_out,)]
+        self._bind(np.empty(sum(int(np.prod(s)) for s in shapes), dtype), shapes)
+        # torch.nn.Linear: weight and bias both ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+        for k, p in enumerate(self.params):
+            bound = 1.0 / np.sqrt(self.sizes[k // 2])
+            p[...] = rng.uniform(-bound, bound, size=p.shape)
+
+    def _bind(self, flat, shapes):
+        """Make `params` and `grads` views of the flat arrays `flat` and `grad`."""
+        self.flat, self.grad = flat, np.zeros_like(flat)
+        self.params, self.grads, offset = [], [], 0
+        for shape in shapes:
+            n = int(np.prod(shape))
+            self.params.append(self.flat[offset:offset + n].reshape(shape))
+            self.grads.append(self.grad[offset:offset + n].reshape(shape))
+            offset += n
+
+    @property
+    def dtype(self):
+        return self.flat.dtype
+
+    def __call__(self, x):
+        """Inference: the output for a batch `x` of shape (B, sizes[0])."""
+        h = np.asarray(x, self.dtype)
+        last = len(self.params) - 2
+        for k in range(0, len(self.params), 2):
+            h = h @ self.params[k]
+            h += self.params[k + 1]
+            if k < last:
+                np.maximum(h, 0, out=h)
+        return h
+
+    def forward(self, x):
+        """Output and cache: the cache holds the input of every layer (post-ReLU)."""
+        h = np.asarray(x, self.dtype)
+        cache = [h]
+        last = len(self.params) - 2
+        for k in range(0, len(self.params), 2):
+            h = h @ self.params[k]
+            h += self.params[k + 1]
+            if k < last:
+                np.maximum(h, 0, out=h)
+                cache.append(h)
+        return h, cache
+
+    def backward(self, cache, dy, input_grad=False):
+        """Gradients of sum(y * dy) for the batch in `cache`, aligned with `params`.
+
+        dW_l = h_{l-1}^T dh_l,  db_l = sum_rows dh_l,  dh_{l-1} = (dh_l W_l^T) * 1[h_{l-1} > 0].
+        The returned arrays are views into `self.grad` (overwritten by the next call).
+        With `input_grad=True` also returns dL/dx.
+        """
+        dh = np.asarray(dy, self.dtype)
+        for layer in range(len(cache) - 1, -1, -1):
+            h = cache[layer]
+            W = self.params[2 * layer]
+            np.matmul(h.T, dh, out=self.grads[2 * layer])
+            np.sum(dh, axis=0, out=self.grads[2 * layer + 1])
+            if layer > 0 or input_grad:
+                dh = dh @ W.T
+                if layer > 0:
+                    dh *= h > 0
+        return (self.grads, dh) if input_grad else self.grads
+
+    def copy(self):
+        """A new network with the same sizes and a copy of the parameters (theta' <- theta)."""
+        other = MLP.__new__(MLP)
+        other.sizes = self.sizes
+        other._bind(self.flat.copy(), [p.shape for p in self.params])
+        return other
+
+
+def polyak(target, source, tau):
+    """theta' <- tau * theta + (1 - tau) * theta', in place on `target`."""
+    target.flat *= 1.0 - tau
+    target.flat += tau * source.flat
+
+
+class Adam:
+    """Adam exactly as torch.optim.Adam (no weight decay, no amsgrad):
+
+    m <- b1 m + (1 - b1) g,  v <- b2 v + (1 - b2) g^2,
+    p <- p - lr * (m / (1 - b1^t)) / (sqrt(v / (1 - b2^t)) + eps).
+    """
+
+    def __init__(self, params, lr=1e-3, betas=(0.9, 0.999), eps=1e-8):
+        self.params = list(params)
+        self.lr, (self.b1, self.b2), self.eps = lr, betas, eps
+        self.m = [np.zeros_like(p) for p in self.params]
+        self.v = [np.zeros_like(p) for p in self.params]
+        self.t = 0
+
+    def step(self, grads):
+        self.t += 1
+        c1 = 1.0 - self.b1 ** self.t
+        c2 = 1.0 - self.b2 ** self.t
+        for p, g, m, v in zip(self.params, grads, self.m, self.v):
+            m *= self.b1
+            m += (1.0 - self.b1) * g
+            v *= self.b2
+            v += (1.0 - self.b2) * (g * g)
+            denom = np.sqrt(v / c2)
+            denom += self.eps
+            p -= (self.lr / c1) * m / denom
+
+
+def save(path, **nets):
+    """Save networks by name to one `.npz` file (sizes and parameters)."""
+    arrays = {}
+    for name, net in nets.items():
+        arrays[f"{name}/sizes"] = np.array(net.sizes)
+        arrays[f"{name}/flat"] = net.flat
+    np.savez(path, **arrays)
+
+
+def load(path):
+    """Load the networks saved by `save`, as a dict name -> MLP."""
+    nets = {}
+    with np.load(path) as data:
+        for key in data.files:
+            name, field = key.rsplit("/", 1)
+            if field != "sizes":
+                continue
+            flat = data[f"{name}/flat"]
+            net = MLP(data[key], np.random.default_rng(0), dtype=flat.dtype)
+            net.flat[...] = flat
+            nets[name] = net
+    return nets

@@ -1,0 +1,87 @@
+"""Replay buffer with hindsight relabeling (Sec. 3.2 and the storing loop of Algorithm 1).
+
+A transition is `(s, a, r, r_g, s', g, terminated)`: `r` is the external reward of the
+environment, `r_g = 1[s' reached g]` the goal-conditioned reward of Sec. 3.2.
+`terminated` is the environment's own termination only: a time-limit truncation is
+stored as non-terminal, because "to maintain the Markovity, when making updates we
+treat terminating transitions due to timeout as non-terminating transitions" (Sec. 4.1).
+"""
+import numpy as np
+
+
+class ReplayBuffer:
+    """A preallocated ring buffer: once full, new transitions overwrite the oldest."""
+
+    def __init__(self, capacity, state_dim, dtype=np.float32):
+        if capacity < 1:
+            raise ValueError(f"replay capacity must be positive, got {capacity}")
+        self.capacity, self.size, self.next = int(capacity), 0, 0
+        self.s = np.zeros((capacity, state_dim), dtype)
+        self.s2 = np.zeros((capacity, state_dim), dtype)
+        self.g = np.zeros((capacity, state_dim), dtype)
+        self.a = np.zeros(capacity, np.int64)
+        self.r = np.zeros(capacity, dtype)
+        self.r_g = np.zeros(capacity, dtype)
+        self.terminated = np.zeros(capacity, bool)
+
+    def __len__(self):
+        return self.size
+
+    def add(self, s, a, r, r_g, s2, g, terminated):
+        """Store a batch of T transitions (arrays with leading dimension T)."""
+        T = len(a)
+        if T > self.capacity:
+            raise ValueError(f"cannot store {T} transitions in a buffer of {self.capacity}")
+        idx = (self.next + np.arange(T)) % self.capacity
+        self.s[idx], self.a[idx], self.r[idx], self.r_g[idx] = s, a, r, r_g
+        self.s2[idx], self.g[idx], self.terminated[idx] = s2, g, terminated
+        self.next = (self.next + T) % self.capacity
+        self.size = min(self.size + T, self.capacity)
+
+    def sample(self, batch_size, rng):
+        """A uniform minibatch (with replacement) as a dict of arrays."""
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        idx = rng.integers(0, self.size, size=batch_size)
+        return {"s": self.s[idx], "a": self.a[idx], "r": self.r[idx], "r_g": self.r_g[idx],
+                "s2": self.s2[idx], "g": self.g[idx], "terminated": self.terminated[idx]}
+
+    def sample_states(self, n, rng):
+        """n distinct visited states (the waypoint set W of Sec. 4.2), fewer if fewer are stored."""
+        if self.size == 0:
+            raise ValueError("cannot sample waypoints from an empty replay buffer")
+        idx = rng.choice(self.size, size=min(n, self.size), replace=False)
+        return self.s[idx].copy()
+
+
+def her_goals(states, goal, K, rng, p_keep=0.5):
+    """Goals of Algorithm 1's storing loop for an episode `states = (s_0, ..., s_T)`:
+
+    for each t < T, with probability `p_keep` (0.5) g_t = g (the episode's goal),
+    else g_t = s_{t'} with t' ~ Unif[t+1, min(t+K, T)] (a future state of the same
+    episode, at most K steps ahead). Returns `(goals, source)`, `source[t]` being t'
+    or -1 where the real goal was kept.
+    """
+    states = np.asarray(states)
+    T = len(states) - 1
+    if T < 1 or K < 1:
+        raise ValueError(f"need an episode of at least one step and K >= 1, got T={T}, K={K}")
+    t = np.arange(T)
+    last = np.minimum(t + K, T)
+    future = t + 1 + np.floor(rng.random(T) * (last - t)).astype(np.int64)
+    keep = rng.random(T) < p_keep
+    source = np.where(keep, -1, future)
+    goals = np.where(keep[:, None], np.asarray(goal, states.dtype)[None, :], states[future])
+    return goals, source
+
+
+def store_episode(buffer, states, actions, rewards, terminated, goal, K, rng, reached):
+    """Relabel one goal episode with `her_goals`, label r_g = 1[s_{t+1} reached g_t]
+    with the reach test `reached(s, g)`, and store its T transitions in `buffer`.
+
+    `terminated[t]` is True only where the environment itself terminated at s_{t+1}.
+    """
+    states = np.asarray(states)
+    goals, _ = her_goals(states, goal, K, rng)
+    r_g = reached(states[1:], goals).astype(buffer.r_g.dtype)
+    buffer.add(states[:-1], actions, rewards, r_g, states[1:], goals, terminated)
