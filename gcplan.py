@@ -10,10 +10,11 @@ clipped Double-DQN target against maximisation bias (Sec. 3.4, Eq. 6).
 The standard-RL baseline of Sec. 4.2 is the same agent with an all-zero goal, the
 external reward and no R-network: it goes through the same `Agent.update`.
 """
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+import mlp
 from mlp import MLP, Adam, polyak
 from replay import store_episode
 
@@ -33,6 +34,10 @@ class Config:
     clipped: bool = True                # TD3-style target (Eq. 6) and planner (Eq. 7); False: Eq. 5/3
     buffer_size: int = 1_000_000        # replay capacity (not given in the paper)
     delta_steps: int = 2000             # random-action steps to measure delta (Sec. 4.1)
+    # Waypoint planning (Algorithm 2). The paper's planner: "iterate", no bounds, no cut-off.
+    plan_solver: str = "iterate"        # "iterate" (Eq. 3/7 as in the paper) or "policy"
+    plan_bounds: bool = False           # project R onto the bounds from the reward range
+    plan_max_segment: int = None        # k_max: trust only pairs with V >= gamma^k_max
 
 
 # ---- goals (Sec. 4.1) ---------------------------------------------------------------
@@ -73,7 +78,7 @@ class TDNet:
     def __init__(self, sizes, rng, lr):
         self.online = MLP(sizes, rng)
         self.target = self.online.copy()
-        self.opt = Adam(self.online.params, lr=lr)
+        self.opt = Adam([self.online.flat], lr=lr)  # one flat array: a few large NumPy ops
 
     def step(self, out, cache, a, y, weight=None):
         """One Adam step on mean_i w_i (y_i - net(x_i)[a_i])^2, given the forward pass
@@ -84,7 +89,8 @@ class TDNet:
         w = np.ones_like(err) if weight is None else weight
         dy = np.zeros_like(out)
         dy[rows, a] = (2.0 / B) * w * err
-        self.opt.step(self.online.backward(cache, dy))
+        self.online.backward(cache, dy)
+        self.opt.step([self.online.grad])
         return float(np.mean(w * np.square(err)))
 
 
@@ -156,6 +162,26 @@ class Agent:
             polyak(net.target, net.online, cfg.tau)
         return losses
 
+    def save(self, path, **arrays):
+        """Save Q, Q', R, R' (and any arrays, e.g. waypoints and delta) to one `.npz`."""
+        nets = {"Q": self.Q.online, "Q_target": self.Q.target}
+        if self.R is not None:
+            nets.update(R=self.R.online, R_target=self.R.target)
+        mlp.save(path, **nets, **arrays)
+
+    @classmethod
+    def load(cls, path, cfg):
+        """The agent saved by `save` (optimizer state is not kept), and the saved arrays."""
+        items = mlp.load(path)
+        Q = items["Q"]
+        cfg = replace(cfg, hidden=tuple(Q.sizes[1:-1]))
+        agent = cls(Q.sizes[0] // 2, Q.sizes[-1], cfg, np.random.default_rng(0), "R" in items)
+        for net, name in ((agent.Q, "Q"), (agent.R, "R")):
+            if net is not None:
+                net.online.flat[...] = items.pop(name).flat
+                net.target.flat[...] = items.pop(name + "_target").flat
+        return agent, items
+
 
 # ---- data collection (Algorithm 1, episode loop) ------------------------------------
 
@@ -203,18 +229,35 @@ def dqn_episode(env, agent, buffer, rng, max_steps=None, learn=True):
             return steps, ret
 
 
-def gc_return(env, agent, delta, rng, episodes):
-    """Mean discounted goal-conditioned return E[gamma^T] of greedy pi_g (no epsilon),
-    from reset states with goals sampled as in training (Fig. 1a/1b)."""
-    total = 0.0
+def gc_evaluate(env, agent, delta, rng, episodes):
+    """Greedy pi_g (no epsilon) from reset states on goals sampled as in training.
+
+    Returns (true, estimate): the Monte-Carlo mean of the discounted goal-conditioned
+    return gamma^T (0 if g is not reached; Fig. 1a/1b) and the mean of the agent's own
+    estimate max_a Q(s_0, a, g) over the same (s_0, g) (Sec. 4.3, Fig. 1e)."""
+    true, estimate = 0.0, 0.0
     for _ in range(episodes):
         s, _ = env.reset(seed=int(rng.integers(2**31)))
         g = sample_goal(np.asarray(s, np.float32), delta, rng, agent.cfg.goal_d)
+        estimate += float(np.max(agent.q_values(s, g)))
         t, done = 0, False
         while not done:
             s, _, terminated, truncated, _ = env.step(agent.act(s, g))
             t += 1
-            if reached(s, g, delta):
-                total += agent.cfg.gamma ** t
-            done = reached(s, g, delta) or terminated or truncated
+            hit = bool(reached(s, g, delta))
+            true += agent.cfg.gamma ** t if hit else 0.0
+            done = hit or terminated or truncated
+    return true / episodes, estimate / episodes
+
+
+def dqn_evaluate(env, agent, rng, episodes):
+    """Mean undiscounted external return of the greedy baseline policy argmax_a Q(s, a, 0)."""
+    total = 0.0
+    for _ in range(episodes):
+        s, _ = env.reset(seed=int(rng.integers(2**31)))
+        zero, done = np.zeros_like(np.asarray(s, np.float32)), False
+        while not done:
+            s, r, terminated, truncated, _ = env.step(agent.act(s, zero))
+            total += r
+            done = terminated or truncated
     return total / episodes

@@ -104,49 +104,73 @@ class Adam:
     """Adam exactly as torch.optim.Adam (no weight decay, no amsgrad):
 
     m <- b1 m + (1 - b1) g,  v <- b2 v + (1 - b2) g^2,
-    p <- p - lr * (m / (1 - b1^t)) / (sqrt(v / (1 - b2^t)) + eps).
+    p <- p - (lr / (1 - b1^t)) m / (sqrt(v) / sqrt(1 - b2^t) + eps).
+
+    The moments of parameters whose gradient stays zero (dead ReLU units) decay
+    geometrically into float32 subnormals, which the CPU processes about 100 times more
+    slowly. Every `flush_every` steps, moments below the smallest normal float are set
+    to zero. A moment that small moves its parameter by at most lr * 1.2e-38 / eps
+    (about 1e-33) and changes sqrt(v) + eps by a relative 1e-11: no result changes
+    beyond float32 resolution.
     """
 
-    def __init__(self, params, lr=1e-3, betas=(0.9, 0.999), eps=1e-8):
+    def __init__(self, params, lr=1e-3, betas=(0.9, 0.999), eps=1e-8, flush_every=100):
         self.params = list(params)
         self.lr, (self.b1, self.b2), self.eps = lr, betas, eps
         self.m = [np.zeros_like(p) for p in self.params]
         self.v = [np.zeros_like(p) for p in self.params]
-        self.t = 0
+        self._tmp = [np.empty_like(p) for p in self.params]
+        self.t, self.flush_every = 0, flush_every
 
     def step(self, grads):
         self.t += 1
-        c1 = 1.0 - self.b1 ** self.t
-        c2 = 1.0 - self.b2 ** self.t
-        for p, g, m, v in zip(self.params, grads, self.m, self.v):
+        step_size = self.lr / (1.0 - self.b1 ** self.t)
+        sqrt_c2 = np.sqrt(1.0 - self.b2 ** self.t)
+        for p, g, m, v, tmp in zip(self.params, grads, self.m, self.v, self._tmp):
             m *= self.b1
-            m += (1.0 - self.b1) * g
+            m += np.multiply(g, 1.0 - self.b1, out=tmp)
             v *= self.b2
-            v += (1.0 - self.b2) * (g * g)
-            denom = np.sqrt(v / c2)
-            denom += self.eps
-            p -= (self.lr / c1) * m / denom
+            v += np.multiply(np.square(g, out=tmp), 1.0 - self.b2, out=tmp)
+            if self.flush_every and self.t % self.flush_every == 0:
+                for moment in (m, v):
+                    np.copyto(moment, 0, where=np.abs(moment, out=tmp) < np.finfo(p.dtype).tiny)
+            np.sqrt(v, out=tmp)
+            tmp /= sqrt_c2
+            tmp += self.eps
+            np.divide(m, tmp, out=tmp)
+            tmp *= step_size
+            p -= tmp
+
+def _npz(path):
+    path = str(path)
+    return path if path.endswith(".npz") else path + ".npz"
 
 
-def save(path, **nets):
-    """Save networks by name to one `.npz` file (sizes and parameters)."""
+def save(path, **items):
+    """Save networks (sizes and parameters) and plain arrays by name to one `.npz` file."""
     arrays = {}
-    for name, net in nets.items():
-        arrays[f"{name}/sizes"] = np.array(net.sizes)
-        arrays[f"{name}/flat"] = net.flat
-    np.savez(path, **arrays)
+    for name, item in items.items():
+        if "/" in name:
+            raise ValueError(f"cannot save {name!r}: names must not contain '/'")
+        if isinstance(item, MLP):
+            arrays[f"{name}/sizes"] = np.array(item.sizes)
+            arrays[f"{name}/flat"] = item.flat
+        else:
+            arrays[name] = np.asarray(item)
+    np.savez(_npz(path), **arrays)
 
 
 def load(path):
-    """Load the networks saved by `save`, as a dict name -> MLP."""
-    nets = {}
-    with np.load(path) as data:
+    """Load what `save` wrote, as a dict name -> MLP (networks) or ndarray (arrays)."""
+    items = {}
+    with np.load(_npz(path)) as data:
         for key in data.files:
-            name, field = key.rsplit("/", 1)
-            if field != "sizes":
-                continue
-            flat = data[f"{name}/flat"]
-            net = MLP(data[key], np.random.default_rng(0), dtype=flat.dtype)
-            net.flat[...] = flat
-            nets[name] = net
-    return nets
+            name, slash, field = key.partition("/")
+            if not slash:
+                items[name] = data[key]
+            elif field == "sizes":
+                flat = data[f"{name}/flat"]
+                net = MLP(data[key], np.random.default_rng(0), dtype=flat.dtype)
+                net.flat[...] = flat
+                items[name] = net
+    return items

@@ -22,43 +22,123 @@ def _check_matrix(name, M, shape=None):
     return M
 
 
-def solve(R, V, R_target=None, V_target=None, tol=1e-6, max_iters=10_000):
+def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", tol=1e-6,
+          max_iters=3000, return_info=False):
     """The value v[i] = V(w_i) of the best plan from every waypoint, R[i, j] = R_{w_j}(w_i),
     V[i, j] = V_{w_j}(w_i).
 
-    Without targets, the fixed point of Eq. 3, v[i] <- max_j R[i, j] + V[i, j] v[j].
-    With targets, Eq. 7: select j* = argmax_j R[i, j] + V[i, j] v[j], then evaluate
-    v[i] <- min(R, R')[i, j*] + min(V, V')[i, j*] v[j*]. Stops when no entry changes by
-    more than `tol`; Eq. 7 need not converge, and a warning says so when it does not.
+    Without targets, the fixed point of Eq. 3, v[i] = max_j R[i, j] + V[i, j] v[j].
+    With targets, Eq. 7: select j* = argmax_j R[i, j] + V[i, j] v[j] with the online
+    values, evaluate v[i] = min(R, R')[i, j*] + min(V, V')[i, j*] v[j*] with the min.
+    `edges` (boolean, optional) restricts the max to the trusted pairs; a row without
+    any trusted pair keeps all of its pairs.
+
+    solver="iterate": the paper's iteration of the update rule from v = 0 until no entry
+      changes by more than `tol`, at most `max_iters` times. Eq. 3 is a contraction
+      (factor max V < 1) and converges; Eq. 7 need not, and may cycle.
+    solver="policy": policy iteration with the same fixed points: fix the selection j*,
+      evaluate it exactly (a linear solve), re-select with the online values, until the
+      selection repeats. For Eq. 3 this is exact policy iteration; for Eq. 7 it stops on
+      a cycle, and the values returned are still the exact evaluation of one selection.
+
+    Non-convergence is reported with a RuntimeWarning. With `return_info` also returns
+    {"iterations", "converged", "change"}.
     """
     R = _check_matrix("R", R)
     V = _check_matrix("V", V, R.shape)
     if (R_target is None) != (V_target is None):
         raise ValueError("give both R_target and V_target, or neither")
-    targets = R_target is not None
-    if targets:
-        R_eval = np.minimum(R, _check_matrix("R_target", R_target, R.shape))
-        V_eval = np.minimum(V, _check_matrix("V_target", V_target, R.shape))
     for name, M in (("V", V), ("V_target", V_target)):
         if M is not None and not (np.min(M) >= 0 and np.max(M) < 1):
             raise ValueError(f"{name} must lie in [0, 1) for the iteration to converge, "
                              f"got range [{np.min(M):.4g}, {np.max(M):.4g}]")
+    if R_target is not None:
+        R_eval = np.minimum(R, _check_matrix("R_target", R_target, R.shape))
+        V_eval = np.minimum(V, _check_matrix("V_target", V_target, R.shape))
+    else:
+        R_eval, V_eval = R, V
+    if edges is not None:
+        edges = np.asarray(edges, bool)
+        if edges.shape != R.shape:
+            raise ValueError(f"edges must be {R.shape}, got shape {edges.shape}")
+        edges = edges | ~edges.any(axis=1, keepdims=True)
+        R = np.where(edges, R, -np.inf)  # excluded from the max, never selected
+    if solver not in ("iterate", "policy"):
+        raise ValueError(f"solver must be 'iterate' or 'policy', got {solver!r}")
+    step = _policy_iteration if solver == "policy" else _value_iteration
+    v, info = step(R, V, R_eval, V_eval, tol, max_iters)
+    if not info["converged"]:
+        warnings.warn(f"waypoint DP ({solver}) did not converge in {info['iterations']} "
+                      f"iterations (last change {info['change']:.3g})", RuntimeWarning, stacklevel=2)
+    return (v, info) if return_info else v
+
+
+def _select(R, V, v, block=64):
+    """j*[i] = argmax_j R[i, j] + V[i, j] v[j], in float64, a block of rows at a time so
+    that the scores stay in cache."""
+    n, m = R.shape
+    best = np.empty(n, np.int64)
+    scores = np.empty((min(block, n), m))
+    for lo in range(0, n, block):
+        hi = min(n, lo + block)
+        s = scores[:hi - lo]
+        np.multiply(V[lo:hi], v, out=s)
+        s += R[lo:hi]
+        np.argmax(s, axis=1, out=best[lo:hi])
+    return best
+
+
+def _value_iteration(R, V, R_eval, V_eval, tol, max_iters):
+    """v <- R_eval[i, j*] + V_eval[i, j*] v[j*], j* = argmax_j R + V v (Eq. 3 / Eq. 7)."""
     rows = np.arange(len(R))
     v = np.zeros(len(R))  # float64: float32 cannot resolve tol on values near 1/(1-gamma)
-    for _ in range(max_iters):
-        scores = R + V * v
-        if targets:
-            best = np.argmax(scores, axis=1)
-            v_new = R_eval[rows, best] + V_eval[rows, best] * v[best]
-        else:
-            v_new = np.max(scores, axis=1)
-        change = np.max(np.abs(v_new - v))
+    change = np.inf
+    for it in range(1, max_iters + 1):
+        best = _select(R, V, v)
+        v_new = R_eval[rows, best] + V_eval[rows, best] * v[best]
+        change = float(np.max(np.abs(v_new - v)))
         v = v_new
         if change <= tol:
-            return v
-    warnings.warn(f"waypoint DP did not converge in {max_iters} iterations "
-                  f"(last change {change:.3g} > tol {tol:g})", RuntimeWarning, stacklevel=2)
-    return v
+            return v, {"iterations": it, "converged": True, "change": change}
+    return v, {"iterations": max_iters, "converged": False, "change": change}
+
+
+def _policy_iteration(R, V, R_eval, V_eval, tol, max_iters):
+    """Select j* with the online values, solve v = R_eval[i, j*] + V_eval[i, j*] v[j*]
+    exactly, repeat until a selection comes back (converged if it is the last one)."""
+    n = len(R)
+    rows = np.arange(n)
+    v, seen, best = np.zeros(n), {}, None
+    for it in range(1, max_iters + 1):
+        best = _select(R, V, v)
+        key = best.tobytes()
+        if key in seen:
+            return v, {"iterations": it - 1, "converged": seen[key] == it - 1,
+                       "change": 0.0 if seen[key] == it - 1 else np.inf}
+        seen[key] = it
+        A = np.eye(n)
+        A[rows, best] -= V_eval[rows, best]
+        v = np.linalg.solve(A, R_eval[rows, best].astype(np.float64))
+    return v, {"iterations": max_iters, "converged": False, "change": np.inf}
+
+
+def reward_bounds(V, r_lo, r_hi, gamma):
+    """Bounds on R_g(s) implied by V = V_g(s) and per-step rewards in [r_lo, r_hi].
+
+    Let tau >= 1 be the step at which the segment ends (g reached or the episode
+    terminated; tau = inf if neither) and T the step at which g is reached. Then
+    R_g(s) = E[sum_{t<tau} gamma^t r_t] and V = E[gamma^T 1[g reached]] <= E[gamma^tau],
+    so E[sum_{t<tau} gamma^t] = E[1 - gamma^tau] / (1 - gamma) <= (1 - V) / (1 - gamma).
+    If r_hi >= 0, sum_{t<tau} gamma^t r_t <= r_hi sum_{t<tau} gamma^t, so
+    R_g(s) <= r_hi (1 - V) / (1 - gamma); if r_hi < 0, the first reward alone bounds it,
+    R_g(s) <= r_hi. Symmetrically R_g(s) >= r_lo (1 - V) / (1 - gamma) if r_lo <= 0,
+    else R_g(s) >= r_lo. Returns (lower, upper), arrays shaped like V.
+    """
+    V = np.asarray(V, np.float64)
+    span = (1.0 - V) / (1.0 - gamma)
+    upper = r_hi * span if r_hi >= 0 else np.full_like(V, r_hi)
+    lower = r_lo * span if r_lo <= 0 else np.full_like(V, r_lo)
+    return lower, upper
 
 
 def pair_values(agent, S, G, targets=True, chunk_pairs=4096):
@@ -96,19 +176,48 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096):
 
 
 class Planner:
-    """Algorithm 2: pre-plan over the waypoints W, then act by re-planning at every step."""
+    """Algorithm 2: pre-plan over the waypoints W, then act by re-planning at every step.
 
-    def __init__(self, agent, waypoints, chunk_pairs=4096, tol=1e-6, max_iters=10_000):
-        self.agent, self.chunk_pairs = agent, chunk_pairs
+    The agent's Config chooses the variant: `clipped` (Eq. 7, else Eq. 3), `plan_solver`
+    ("iterate" as in the paper, or "policy"), `plan_bounds` (project R onto the bounds
+    that V and the reward range `reward_range = (r_lo, r_hi)` imply, `reward_bounds`)
+    and `plan_max_segment` k_max (trust only pairs with V >= gamma^k_max).
+    """
+
+    def __init__(self, agent, waypoints, reward_range=None, chunk_pairs=4096):
+        self.agent, self.chunk_pairs, cfg = agent, chunk_pairs, agent.cfg
+        if cfg.plan_bounds and reward_range is None:
+            raise ValueError("plan_bounds needs the reward range (r_lo, r_hi)")
+        self.reward_range = reward_range if cfg.plan_bounds else None
         self.W = np.asarray(waypoints, np.float32)
-        self.targets = agent.cfg.clipped  # Eq. 7 with the TD3-style correction, else Eq. 3
-        pv = pair_values(agent, self.W, self.W, self.targets, chunk_pairs)
-        self.v = solve(pv["R"], pv["V"], pv.get("R_target"), pv.get("V_target"), tol, max_iters)
+        self.targets = cfg.clipped
+        pv = self.pairs(self.W, self.targets)
+        self.v, self.info = solve(pv["R"], pv["V"], pv.get("R_target"), pv.get("V_target"),
+                                  edges=self.trusted(pv["V"]), solver=cfg.plan_solver,
+                                  return_info=True)
+
+    def pairs(self, S, targets):
+        """pair_values of the states S against the waypoints, R projected onto its bounds."""
+        pv = pair_values(self.agent, S, self.W, targets, self.chunk_pairs)
+        if self.reward_range is not None:
+            for r, v in (("R", "V"), ("R_target", "V_target")):
+                if r in pv:
+                    lower, upper = reward_bounds(pv[v], *self.reward_range, self.agent.cfg.gamma)
+                    np.clip(pv[r], lower, upper, out=pv[r])
+        return pv
+
+    def trusted(self, V):
+        """The pairs short enough to trust, V >= gamma^k_max (None: all of them)."""
+        k_max = self.agent.cfg.plan_max_segment
+        return None if k_max is None else V >= self.agent.cfg.gamma ** k_max
 
     def _next_waypoint(self, s, targets):
-        pv = pair_values(self.agent, np.atleast_2d(s), self.W, targets, self.chunk_pairs)
-        j = int(np.argmax(pv["R"][0] + pv["V"][0] * self.v))
-        return j, pv
+        pv = self.pairs(np.atleast_2d(s), targets)
+        scores = pv["R"][0] + pv["V"][0] * self.v
+        edges = self.trusted(pv["V"][0])
+        if edges is not None and edges.any():
+            scores = np.where(edges, scores, -np.inf)
+        return int(np.argmax(scores)), pv
 
     def act(self, s):
         """s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s'); return pi_{s_next}(s)."""
@@ -124,3 +233,18 @@ class Planner:
             V = min(pv["V"][0, j], pv["V_target"][0, j])
             return float(R + V * self.v[j])
         return float(pv["R"][0, j] + pv["V"][0, j] * self.v[j])
+
+
+def plan_episode(env, planner, seed, gamma):
+    """One episode acting with the planner, re-planning at every step (Sec. 4.2).
+
+    Returns (undiscounted external return, discounted return sum_t gamma^t r_t, and the
+    planner's estimate V(s_0) of the latter, Sec. 4.3)."""
+    s, _ = env.reset(seed=seed)
+    estimate = planner.value(s)
+    total, discounted, discount, done = 0.0, 0.0, 1.0, False
+    while not done:
+        s, r, terminated, truncated, _ = env.step(planner.act(s))
+        total, discounted, discount = total + r, discounted + discount * r, discount * gamma
+        done = terminated or truncated
+    return total, discounted, estimate

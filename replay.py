@@ -46,6 +46,13 @@ class ReplayBuffer:
         return {"s": self.s[idx], "a": self.a[idx], "r": self.r[idx], "r_g": self.r_g[idx],
                 "s2": self.s2[idx], "g": self.g[idx], "terminated": self.terminated[idx]}
 
+    def reward_range(self):
+        """(r_lo, r_hi): the smallest and largest external reward stored so far."""
+        if self.size == 0:
+            raise ValueError("the reward range of an empty replay buffer is undefined")
+        r = self.r[:self.size]
+        return float(r.min()), float(r.max())
+
     def sample_states(self, n, rng):
         """n distinct visited states (the waypoint set W of Sec. 4.2), fewer if fewer are stored."""
         if self.size == 0:

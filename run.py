@@ -1,0 +1,416 @@
+"""Reproduce the experiments of Sec. 4 (Figure 1 a-f) on CartPole-v1 and MountainCar-v0.
+
+    python run.py cartpole                 # the default experiment (README: wall time)
+    python run.py mountaincar --bias       # with the maximisation-bias study of Sec. 4.3
+    python run.py cartpole --quick         # a tiny run of the same code path
+
+Every seed trains, one after the other: the goal-conditioned agent of Algorithm 1,
+evaluated by waypoint planning (Algorithm 2), as method `planner`; the standard-RL
+baseline of Sec. 4.2 as `dqn`; with --bias also the agent without the TD3-style
+correction (Eq. 5 and Eq. 3 instead of Eq. 6 and Eq. 7) as `planner_noclip`.
+One seed is one call `run_seed(spec) -> rows`; seeds run in parallel processes.
+"""
+import argparse
+import csv
+import json
+import os
+import platform
+import queue
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, wait, FIRST_COMPLETED
+from dataclasses import asdict, dataclass, fields, replace
+from multiprocessing import get_context
+
+import numpy as np
+
+ENVS = {"cartpole": "CartPole-v1", "mountaincar": "MountainCar-v0"}
+METRICS = ("gc_return", "external_return", "gc_value_true", "gc_value_est",
+           "ext_value_true", "ext_value_est")
+
+
+@dataclass
+class Settings:
+    """One experiment: what is trained, for how long, and how it is evaluated."""
+    env: str = "cartpole"
+    steps: int = 50_000          # environment steps (= updates) per method and seed
+    eval_every: int = 5_000      # evaluate after every this many steps
+    seeds: int = 3               # seeds 0 .. seeds-1 (the paper: 5)
+    jobs: int = 0                # parallel processes; 0 = number of cores
+    waypoints: int = 1000        # N, waypoints sampled from the replay buffer (Sec. 4.2)
+    plan_episodes: int = 10      # planner and baseline episodes per evaluation
+    gc_episodes: int = 100       # goal episodes per evaluation of pi_g (Fig. 1a/1b)
+    bias: bool = False           # also train planner_noclip (Sec. 4.3)
+    hidden: tuple = (400, 300)   # hidden layer widths (Sec. 4.1)
+    solver: str = "iterate"      # planner DP: "iterate" (the paper) or "policy" (gcplan.Config)
+    bounds: bool = False         # project R onto the reward-range bounds
+    max_segment: int = 0         # k_max of trusted pairs; 0 = trust every pair
+
+
+PRESETS = {
+    "cartpole": dict(steps=50_000, eval_every=5_000, seeds=3),
+    "mountaincar": dict(steps=100_000, eval_every=10_000, seeds=3),
+}
+QUICK = dict(steps=600, eval_every=300, seeds=2, waypoints=40, plan_episodes=2,
+             gc_episodes=10, hidden=(32, 32))
+
+_queue = None  # where a worker sends progress and rows; set in each worker process
+
+
+def _init_worker(q):
+    global _queue
+    _queue = q
+
+
+def _send(kind, **message):
+    if _queue is not None:
+        _queue.put((kind, message))
+
+
+# ---- one seed ------------------------------------------------------------------------
+
+def run_seed(spec):
+    """Train and evaluate every method for one seed, saving the goal-conditioned agents;
+    returns the metric rows {seed, method, step, metric, value}. Deterministic in the
+    seed: spec = {"settings": asdict(Settings), "seed": int, "out": folder}."""
+    import gymnasium as gym
+    from gcplan import goal_scale, Config
+
+    s = Settings(**spec["settings"])
+    seed, out = spec["seed"], spec["out"]
+    delta = goal_scale(gym.make(ENVS[s.env]), np.random.default_rng([seed, 0]),
+                       Config().delta_steps)
+    methods = ["planner", "dqn"] + (["planner_noclip"] if s.bias else [])
+    rows = []
+    for k, method in enumerate(methods):
+        rows += train_method(method, s, seed, delta, out, progress=(k, len(methods)))
+    return rows
+
+
+def train_method(method, s, seed, delta, out, progress=(0, 1)):
+    """Train one method for s.steps environment steps, evaluating every s.eval_every."""
+    import gymnasium as gym
+    from gcplan import Agent, Config, dqn_episode, goal_episode
+    from replay import ReplayBuffer
+
+    env, eval_env = gym.make(ENVS[s.env]), gym.make(ENVS[s.env])
+    cfg = Config(hidden=tuple(s.hidden), clipped=method != "planner_noclip",
+                 plan_solver=s.solver, plan_bounds=s.bounds, plan_max_segment=s.max_segment or None)
+    # Both goal-conditioned variants start from the same networks and random stream.
+    rng = np.random.default_rng([seed, 2 if method == "dqn" else 1])
+    state_dim = env.observation_space.shape[0]
+    agent = Agent(state_dim, env.action_space.n, cfg, rng, goal_conditioned=method != "dqn")
+    buffer = ReplayBuffer(min(cfg.buffer_size, s.steps), state_dim)
+    rows, latest, step, next_eval = [], {}, 0, s.eval_every
+    t0 = last_sent = time.time()
+    while step < s.steps:
+        if method == "dqn":
+            n, _ = dqn_episode(env, agent, buffer, rng, max_steps=next_eval - step)
+        else:
+            n, _ = goal_episode(env, agent, buffer, delta, rng, max_steps=next_eval - step)
+        step += n
+        if step >= next_eval:
+            # Common random numbers: all methods are evaluated on the same start states.
+            metrics, waypoints = evaluate(method, agent, buffer, eval_env, delta, s,
+                                          np.random.default_rng([seed, 3, step]))
+            new = [dict(seed=seed, method=method, step=step, metric=m, value=v)
+                   for m, v in metrics.items()]
+            if waypoints is not None:
+                agent.save(os.path.join(out, f"seed{seed}_{method}.npz"),
+                           waypoints=waypoints, delta=delta)
+            rows += new
+            latest = metrics
+            _send("rows", rows=new)
+            next_eval += s.eval_every
+        now = time.time()
+        if now - last_sent > 0.5 or step >= s.steps:
+            _send("progress", seed=seed, method=method, k=progress[0], n=progress[1],
+                  step=step, total=s.steps, sps=step / max(now - t0, 1e-9), latest=latest)
+            last_sent = now
+    return rows
+
+
+def evaluate(method, agent, buffer, env, delta, s, rng):
+    """The evaluation of Sec. 4: returns (metrics, waypoints or None)."""
+    from gcplan import dqn_evaluate, gc_evaluate
+    from planner import Planner, plan_episode
+
+    if method == "dqn":
+        return {"external_return": dqn_evaluate(env, agent, rng, s.plan_episodes)}, None
+    gc_true, gc_est = gc_evaluate(env, agent, delta, rng, s.gc_episodes)
+    waypoints = buffer.sample_states(s.waypoints, rng)
+    planner = Planner(agent, waypoints, buffer.reward_range())
+    runs = np.array([plan_episode(env, planner, int(rng.integers(2**31)), agent.cfg.gamma)
+                     for _ in range(s.plan_episodes)])
+    metrics = {"gc_return": gc_true, "external_return": runs[:, 0].mean(),
+               "gc_value_true": gc_true, "gc_value_est": gc_est,
+               "ext_value_true": runs[:, 1].mean(), "ext_value_est": runs[:, 2].mean(),
+               "plan_converged": planner.info["converged"], "plan_iterations": planner.info["iterations"]}
+    return {m: float(v) for m, v in metrics.items()}, waypoints
+
+
+# ---- results: figures and summary ------------------------------------------------------
+
+def read_metrics(path):
+    """metrics.csv as a dict (method, metric) -> {seed: (steps, values)}."""
+    table = {}
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            key = (row["method"], row["metric"])
+            steps, values = table.setdefault(key, {}).setdefault(int(row["seed"]), ([], []))
+            steps.append(int(row["step"]))
+            values.append(float(row["value"]))
+    return table
+
+
+def _curve(per_seed):
+    """Mean and std over seeds at the steps that every seed has reached."""
+    common = sorted(set.intersection(*(set(st) for st, _ in per_seed.values())))
+    values = np.array([[dict(zip(st, v))[x] for x in common] for st, v in per_seed.values()])
+    return np.array(common), values.mean(0), values.std(0)
+
+
+LABELS = {"planner": "Waypoint-based planning", "dqn": "Standard RL",
+          "planner_noclip": "Waypoint-based planning, no TD3 correction"}
+FIGURES = [  # file, title, y label, [(method, metric, label)]
+    ("gc_return.png", "Goal-conditioned RL (Fig. 1a/1b)", "discounted goal-conditioned return",
+     [("planner", "gc_return", "UVFA with TD3 correction"),
+      ("planner_noclip", "gc_return", "UVFA without")]),
+    ("external_return.png", "Waypoint-based planning (Fig. 1c/1d)",
+     "undiscounted external return",
+     [("dqn", "external_return", LABELS["dqn"]),
+      ("planner", "external_return", LABELS["planner"]),
+      ("planner_noclip", "external_return", LABELS["planner_noclip"])]),
+    ("bias_gc.png", "Maximisation bias, goal-conditioned value (Fig. 1e)",
+     "discounted goal-conditioned return",
+     [("planner", "gc_value_true", "with TD3: true"), ("planner", "gc_value_est", "with TD3: estimated"),
+      ("planner_noclip", "gc_value_true", "without: true"),
+      ("planner_noclip", "gc_value_est", "without: estimated")]),
+    ("bias_external.png", "Maximisation bias, planned external value (Fig. 1f)",
+     "discounted external return",
+     [("planner", "ext_value_true", "with TD3: true"), ("planner", "ext_value_est", "with TD3: estimated"),
+      ("planner_noclip", "ext_value_true", "without: true"),
+      ("planner_noclip", "ext_value_est", "without: estimated")]),
+]
+
+
+def draw_figures(table, out, env_name):
+    """The paper's panels: mean over seeds with a +-1 std band, x = training steps."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for name, title, ylabel, lines in FIGURES:
+        present = [(m, k, label) for m, k, label in lines if (m, k) in table]
+        if not present:
+            continue
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for method, metric, label in present:
+            x, mean, std = _curve(table[(method, metric)])
+            ax.plot(x, mean, label=f"{label} ({len(table[(method, metric)])} seeds)")
+            ax.fill_between(x, mean - std, mean + std, alpha=0.25)
+        ax.set_title(f"{ENVS[env_name]}: {title}")
+        ax.set_xlabel("training steps")
+        ax.set_ylabel(ylabel)
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, name), dpi=80)
+        plt.close(fig)
+        written.append(name)
+    return written
+
+
+def summarize(table):
+    """A markdown table: per method and metric, the last evaluation of every seed."""
+    lines = ["| method | metric | step | mean | std | seeds |", "|---|---|---|---|---|---|"]
+    for (method, metric), per_seed in sorted(table.items()):
+        last = [(st[-1], v[-1]) for st, v in per_seed.values()]
+        steps = sorted({st for st, _ in last})
+        values = np.array([v for _, v in last])
+        step = str(steps[0]) if len(steps) == 1 else f"{steps[0]}-{steps[-1]}"
+        lines.append(f"| {method} | {metric} | {step} | {values.mean():.4g} | "
+                     f"{values.std():.3g} | {len(values)} |")
+    return "\n".join(lines) + "\n"
+
+
+# ---- command line ------------------------------------------------------------------------
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise SystemExit(_fail(message))
+
+
+def _fail(message):
+    print(f"run.py: error: {message}", file=sys.stderr)
+    return 2
+
+
+def parse_settings(argv):
+    """Settings from the command line: the environment's preset, then --quick, then flags."""
+    p = _Parser(description=__doc__.split("\n\n")[0])
+    p.add_argument("env", help="cartpole | mountaincar")
+    p.add_argument("--steps", type=int, help="environment steps per method and seed")
+    p.add_argument("--eval-every", type=int, help="steps between evaluations")
+    p.add_argument("--seeds", type=int, help="number of seeds (paper: 5)")
+    p.add_argument("--jobs", type=int, help="parallel processes (default: cores)")
+    p.add_argument("--waypoints", type=int, help="N, waypoints per plan (paper: 1000)")
+    p.add_argument("--plan-episodes", type=int, help="planner/baseline episodes per evaluation")
+    p.add_argument("--gc-episodes", type=int, help="goal episodes per evaluation")
+    p.add_argument("--bias", action="store_true", default=None, help="add the Sec. 4.3 study")
+    p.add_argument("--solver", choices=("iterate", "policy"), help="planner DP (default: iterate)")
+    p.add_argument("--bounds", action="store_true", default=None,
+                   help="project R onto the bounds the reward range implies")
+    p.add_argument("--max-segment", type=int, help="k_max: trust only pairs with V >= gamma^k_max")
+    p.add_argument("--quick", action="store_true", help="a tiny run of the same code path")
+    p.add_argument("--out", help="output folder (default runs/<env>/<timestamp>)")
+    a = p.parse_args(argv)
+    if a.env not in ENVS:
+        raise SystemExit(_fail(f"unknown environment {a.env!r}; choose from "
+                               f"{', '.join(ENVS)}"))
+    s = replace(Settings(env=a.env), **{**PRESETS[a.env], **(QUICK if a.quick else {})})
+    given = {f.name: getattr(a, f.name) for f in fields(Settings)
+             if getattr(a, f.name, None) is not None and f.name != "env"}
+    s = replace(s, **given)
+    for name in ("steps", "eval_every", "seeds", "waypoints", "plan_episodes", "gc_episodes"):
+        if getattr(s, name) < 1:
+            raise SystemExit(_fail(f"--{name.replace('_', '-')} must be positive, got {getattr(s, name)}"))
+    for name in ("jobs", "max_segment"):
+        if getattr(s, name) < 0:
+            raise SystemExit(_fail(f"--{name.replace('_', '-')} must not be negative, got {getattr(s, name)}"))
+    if s.eval_every > s.steps:
+        raise SystemExit(_fail(f"--eval-every ({s.eval_every}) is larger than --steps ({s.steps})"))
+    out = a.out or os.path.join("runs", a.env, time.strftime("%Y%m%d-%H%M%S"))
+    try:
+        os.makedirs(out, exist_ok=True)
+        probe = os.path.join(out, ".write-test")
+        open(probe, "w").close()
+        os.remove(probe)
+    except OSError as e:
+        raise SystemExit(_fail(f"output folder {out!r} is not writable: {e.strerror or e}"))
+    return s, out
+
+
+class Progress:
+    """One line per running seed, rewritten in place on a terminal; elsewhere a line per
+    finished evaluation."""
+
+    def __init__(self, stream=sys.stdout):
+        self.stream, self.lines, self.drawn = stream, {}, 0
+        self.tty = stream.isatty()
+
+    def update(self, m):
+        done = m["k"] * m["total"] + m["step"]
+        eta = (m["n"] * m["total"] - done) / max(m["sps"], 1e-9)
+        latest = "  ".join(f"{k} {v:.3g}" for k, v in m["latest"].items()
+                           if k in ("external_return", "gc_return"))
+        self.lines[m["seed"]] = (f"seed {m['seed']}  {m['method']:<14} {m['step']:>7}/{m['total']}"
+                                 f"  {m['sps']:6.0f} steps/s  ETA {eta / 60:5.1f} min  {latest}")
+        if self.tty:
+            self.stream.write("\x1b[F" * self.drawn)
+            for seed in sorted(self.lines):
+                self.stream.write("\x1b[2K" + self.lines[seed] + "\n")
+            self.drawn = len(self.lines)
+            self.stream.flush()
+
+    def evaluated(self, rows):
+        if not self.tty and rows:
+            r = rows[0]
+            values = "  ".join(f"{x['metric']} {x['value']:.4g}" for x in rows
+                               if x["metric"] in ("external_return", "gc_return"))
+            print(f"seed {r['seed']}  {r['method']:<14} step {r['step']:>7}  {values}",
+                  file=self.stream, flush=True)
+
+
+def _versions():
+    import gymnasium
+    import matplotlib
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "gymnasium": gymnasium.__version__, "matplotlib": matplotlib.__version__,
+            "platform": platform.platform()}
+
+
+def run_experiment(s, out):
+    """Run all seeds in parallel processes, writing metrics.csv as evaluations finish;
+    figures and summary.md are drawn from whatever was measured, even if interrupted."""
+    from gcplan import Config
+
+    jobs = min(s.jobs or os.cpu_count() or 1, s.seeds)
+    blas_threads = max(1, (os.cpu_count() or 1) // jobs)
+    config = {"settings": asdict(s), "seeds": list(range(s.seeds)), "jobs": jobs,
+              "blas_threads": blas_threads, "gcplan.Config": asdict(Config(hidden=s.hidden)),
+              "versions": _versions(), "command": sys.argv, "started": time.strftime("%c")}
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump(config, f, indent=2)
+    metrics_path = os.path.join(out, "metrics.csv")
+    # Spawned workers read the thread count when they import NumPy.
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(blas_threads)
+    ctx = get_context("spawn")
+    q = ctx.Queue()
+    progress, t0, interrupted, failure = Progress(), time.time(), False, None
+    specs = [{"settings": asdict(s), "seed": seed, "out": out} for seed in range(s.seeds)]
+    with open(metrics_path, "w", newline="") as f:
+        writer = csv.DictWriter(f, ["seed", "method", "step", "metric", "value"])
+        writer.writeheader()
+
+        def drain(timeout):
+            try:
+                while True:
+                    kind, m = q.get(timeout=timeout)
+                    timeout = 0
+                    if kind == "rows":
+                        writer.writerows(m["rows"])
+                        f.flush()
+                        progress.evaluated(m["rows"])
+                    else:
+                        progress.update(m)
+            except queue.Empty:
+                pass
+
+        pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker, initargs=(q,))
+        try:
+            pending = {pool.submit(run_seed, spec) for spec in specs}
+            while pending:
+                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                drain(0.05)
+                for fut in done:
+                    if fut.exception() is not None:
+                        failure = fut.exception()
+            drain(0.5)
+            pool.shutdown()
+        except KeyboardInterrupt:
+            interrupted = True
+            pool.shutdown(wait=False, cancel_futures=True)
+            drain(0.5)
+    wall = time.time() - t0
+    table = read_metrics(metrics_path)
+    config.update(wall_seconds=round(wall, 1), interrupted=interrupted,
+                  failed=repr(failure) if failure else None)
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump(config, f, indent=2)
+    if not table:
+        print(f"\nnothing was measured; see {out}")
+        return 1 if failure or interrupted else 0
+    figures = draw_figures(table, out, s.env)
+    summary = summarize(table)
+    status = "interrupted, " if interrupted else ("failed, " if failure else "")
+    header = f"# {ENVS[s.env]}: {s.seeds} seeds x {s.steps} steps ({status}{wall / 60:.1f} min)\n\n"
+    with open(os.path.join(out, "summary.md"), "w") as f:
+        f.write(header + summary)
+    print("\n" + header + summary)
+    print(f"results in {out}: metrics.csv, config.json, summary.md, {', '.join(figures)}")
+    if failure:
+        print(f"run.py: error: a seed failed: {failure!r}", file=sys.stderr)
+        return 1
+    return 130 if interrupted else 0
+
+
+def main(argv=None):
+    s, out = parse_settings(sys.argv[1:] if argv is None else argv)
+    return run_experiment(s, out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

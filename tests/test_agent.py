@@ -1,0 +1,489 @@
+"""Tests of the goal-conditioned agent (gcplan.py): reach test, goal sampling, the TD update
+of Algorithm 1 checked against hand-computed targets, and a short CartPole integration run."""
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import gcplan
+from gcplan import Agent, Config, dqn_episode, goal_episode, goal_scale, reached, sample_goal
+from replay import ReplayBuffer
+
+
+# ---- reach test ------------------------------------------------------------------------------
+
+def test_reached_boundary_cases():
+    delta = np.array([1.0, 2.0, 4.0, 0.25])
+    g = np.array([3.0, -1.0, 0.5, 10.0])
+    on_boundary = g + np.array([0.5, -1.0, 2.0, -0.125])  # ratios +-0.5: sum of squares = 1
+    assert reached(on_boundary, g, delta)
+    assert reached(g, on_boundary, delta)
+    assert reached(g, g, delta)
+    just_out = on_boundary.copy()
+    just_out[0] = np.nextafter(just_out[0], np.inf)
+    assert not reached(just_out, g, delta)
+    # a single component exactly one delta away is reached, a bit more is not
+    for i in range(4):
+        s = g.copy()
+        s[i] += delta[i]
+        assert reached(s, g, delta)
+        s[i] += delta[i] * 1e-6
+        assert not reached(s, g, delta)
+    # the test scales each component by its own delta (not a plain l2 or l-inf ball)
+    assert reached(g + np.array([0.75, 1.0, 0.0, 0.0]), g, delta)      # 0.5625 + 0.25
+    assert not reached(g + np.array([0.75, 1.5, 0.0, 0.0]), g, delta)  # 0.5625 + 0.5625
+    assert reached(g + np.array([0.0, 0.0, 0.0, 0.2]), g, delta)       # 0.64
+    assert not reached(g + np.array([0.0, 0.0, 0.0, 0.3]), g, delta)   # 1.44
+    assert reached(g + np.array([0.0, 0.0, 3.9, 0.0]), g, delta)       # 0.95
+
+
+def test_reached_small_delta_component():
+    delta = np.array([1.0, 0.25])
+    g = np.zeros(2)
+    assert not reached(np.array([0.0, 0.3]), g, delta)  # (0.3/0.25)^2 = 1.44
+    assert reached(np.array([0.9, 0.0]), g, delta)
+
+
+@settings(deadline=None, max_examples=60)
+@given(shape=st.lists(st.integers(1, 4), min_size=0, max_size=2), dim=st.integers(1, 5),
+       seed=st.integers(0, 2**32 - 1), broadcast_goal=st.booleans())
+def test_reached_batched(shape, dim, seed, broadcast_goal):
+    rng = np.random.default_rng(seed)
+    delta = rng.uniform(0.1, 2.0, size=dim)
+    s = rng.normal(size=(*shape, dim))
+    g = rng.normal(size=dim) if broadcast_goal else rng.normal(size=(*shape, dim))
+    s = s * 0.5 * delta / np.sqrt(dim) * rng.uniform(0, 4) + g  # a mix of inside and outside
+    out = np.asarray(reached(s, g, delta))
+    assert out.shape == tuple(shape)
+    assert out.dtype == np.bool_
+    gg = np.broadcast_to(g, s.shape)
+    for idx in np.ndindex(*shape):
+        value = sum(((s[idx][i] - gg[idx][i]) / delta[i]) ** 2 for i in range(dim))
+        assert bool(out[idx]) == (value <= 1.0) or abs(value - 1.0) < 1e-12
+    # symmetric in s and g
+    np.testing.assert_array_equal(reached(gg, s, delta), out)
+
+
+# ---- goal sampling -------------------------------------------------------------------------
+
+def test_sample_goal_statistics():
+    rng = np.random.default_rng(0)
+    delta = np.array([0.01, 1.0, 30.0], np.float32)
+    s = np.array([1.0, -2.0, 100.0], np.float32)
+    n = 20000
+    ratio = np.array([(sample_goal(s, delta, rng) - s) / delta for _ in range(n)], np.float64)
+    # mean 0: std of d z is sqrt(E[d^2]) = sqrt(37)
+    sd = np.sqrt((10 ** 3 - 1) / (3 * 9))
+    assert np.all(np.abs(ratio.mean(0)) < 5 * sd / np.sqrt(n))
+    np.testing.assert_allclose(ratio.std(0), sd, rtol=0.05)
+    # same magnitude distribution in each component: E|d z| = E[d] sqrt(2/pi)
+    np.testing.assert_allclose(np.abs(ratio).mean(0), 5.5 * np.sqrt(2 / np.pi), rtol=0.04)
+    for q in (0.25, 0.5, 0.9):
+        qs = np.quantile(np.abs(ratio), q, axis=0)
+        np.testing.assert_allclose(qs, qs.mean(), rtol=0.06)
+
+
+def test_sample_goal_shared_uniform_step_size():
+    """With many components, |g - s| / delta / sqrt(n) ~ d: it is one d ~ Unif[d_range] per goal."""
+    rng = np.random.default_rng(1)
+    dim = 2000
+    delta = rng.uniform(0.1, 3.0, size=dim).astype(np.float32)
+    s = rng.normal(size=dim).astype(np.float32)
+    for lo, hi in ((1.0, 10.0), (2.0, 3.0)):
+        d_hat, zs = [], []
+        for _ in range(400):
+            g = sample_goal(s, delta, rng, (lo, hi))
+            assert g.dtype == np.float32 and g.shape == s.shape
+            r = (g.astype(np.float64) - s) / delta
+            d_hat.append(np.linalg.norm(r) / np.sqrt(dim))
+            zs.append(r / d_hat[-1])
+        d_hat = np.array(d_hat)
+        assert d_hat.min() > lo * 0.93 and d_hat.max() < hi * 1.07
+        # uniform on [lo, hi]: mean and spread; independent per-component d would concentrate
+        assert abs(d_hat.mean() - (lo + hi) / 2) < 0.1 * (hi - lo)
+        assert abs(d_hat.std() - (hi - lo) / np.sqrt(12)) < 0.15 * (hi - lo) / np.sqrt(12)
+        z = np.concatenate(zs)
+        assert abs(np.mean(np.abs(z) < 1) - 0.6827) < 0.01  # standard normal z
+
+
+# ---- Agent.update against hand-computed targets -----------------------------------------
+
+B, STATE_DIM, N_ACTIONS = 8, 2, 3
+
+
+def make_agent(clipped, seed, goal_conditioned=True, lr=1e-3, tau=0.1, gamma=0.9):
+    cfg = Config(hidden=(5,), gamma=gamma, lr=lr, tau=tau, batch_size=B, clipped=clipped)
+    rng = np.random.default_rng(seed)
+    agent = Agent(STATE_DIM, N_ACTIONS, cfg, rng, goal_conditioned=goal_conditioned)
+    # Targets that differ from the online networks, so that min(Q, Q') and argmax over Q vs
+    # Q' matter.
+    for td in (agent.Q, agent.R) if goal_conditioned else (agent.Q,):
+        td.target.flat += rng.normal(0, 0.4, size=td.target.flat.size).astype(np.float32)
+    return agent
+
+
+def q64(net, x):
+    return net(x).astype(np.float64)
+
+
+def make_batch(agent, seed):
+    """Rows: 0 terminal; 1 r_g = 1 not terminal; 2 truncated (non-terminal) r_g = 0;
+    3 terminal and r_g = 1; others ordinary. Even rows on-policy, odd rows off-policy."""
+    rng = np.random.default_rng(seed + 1000)
+    s = rng.normal(size=(B, STATE_DIM)).astype(np.float32)
+    s2 = rng.normal(size=(B, STATE_DIM)).astype(np.float32)
+    g = rng.normal(size=(B, STATE_DIM)).astype(np.float32)
+    greedy = np.argmax(agent.Q.online(np.concatenate([s, g], 1)), axis=1)
+    a = np.where(np.arange(B) % 2 == 0, greedy, (greedy + 1 + (np.arange(B) % 3 == 1)) % N_ACTIONS)
+    terminated = np.array([1, 0, 0, 1, 0, 0, 0, 0], bool)
+    r_g = np.array([0, 1, 0, 1, 0, 0, 1, 0], np.float32)
+    r = rng.normal(size=B).astype(np.float32)
+    return dict(s=s, a=a.astype(np.int64), r=r, r_g=r_g, s2=s2, g=g, terminated=terminated)
+
+
+def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_on_policy=True):
+    """The TD targets and losses of Algorithm 1 / Eq. 4-6, computed from the networks'
+    outputs before the update."""
+    gamma = agent.cfg.gamma
+    g = batch["g"] if goal_conditioned else np.zeros_like(batch["s"])
+    x = np.concatenate([batch["s"], g], 1)
+    x2 = np.concatenate([batch["s2"], g], 1)
+    rows, a = np.arange(B), batch["a"]
+    if done is None:
+        done = batch["terminated"] | (batch["r_g"] == 1) if goal_conditioned else batch["terminated"]
+    cont = gamma * (1.0 - done.astype(np.float64))
+    Qs, Qn, Qt = q64(agent.Q.online, x), q64(agent.Q.online, x2), q64(agent.Q.target, x2)
+    if clipped:
+        a1 = np.argmax(Qn, axis=1)
+        boot_q = np.minimum(Qn[rows, a1], Qt[rows, a1])
+    else:
+        a1 = np.argmax(Qt, axis=1)
+        boot_q = Qt[rows, a1]
+    reward = batch["r_g"] if goal_conditioned else batch["r"]
+    y_q = reward.astype(np.float64) + cont * boot_q
+    out = {"x": x, "y_q": y_q, "loss_q": np.mean((Qs[rows, a] - y_q) ** 2)}
+    if goal_conditioned:
+        Rs, Rn, Rt = q64(agent.R.online, x), q64(agent.R.online, x2), q64(agent.R.target, x2)
+        boot_r = np.minimum(Rn[rows, a1], Rt[rows, a1]) if clipped else Rt[rows, a1]
+        y_r = batch["r"].astype(np.float64) + cont * boot_r
+        mask = (a == np.argmax(Qs, axis=1)).astype(np.float64)
+        if not mask_on_policy:
+            mask = np.ones(B)
+        out.update(y_r=y_r, mask=mask, loss_r=np.mean(mask * (Rs[rows, a] - y_r) ** 2))
+    return out
+
+
+def fd_grad(net32, x, a, y, w):
+    """Central-difference gradient (float64) of mean_i w_i (net(x_i)[a_i] - y_i)^2 w.r.t. the
+    parameters of a float64 clone of net32 (targets y held fixed: a semi-gradient)."""
+    from mlp import MLP
+    net = MLP(net32.sizes, np.random.default_rng(0), dtype=np.float64)
+    net.flat[...] = net32.flat
+    rows = np.arange(len(a))
+
+    def loss():
+        return np.mean(w * (net(x)[rows, a] - y) ** 2)
+
+    grad, h = np.zeros_like(net.flat), 1e-6
+    for i in range(net.flat.size):
+        old = net.flat[i]
+        net.flat[i] = old + h
+        up = loss()
+        net.flat[i] = old - h
+        down = loss()
+        net.flat[i] = old
+        grad[i] = (up - down) / (2 * h)
+    return grad
+
+
+@pytest.mark.parametrize("clipped", [True, False])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_update_losses_match_hand_targets(clipped, seed):
+    agent = make_agent(clipped, seed)
+    batch = make_batch(agent, seed)
+    exp = hand_targets(agent, batch, clipped)
+    truncated_as_terminal = batch["terminated"] | (batch["r_g"] == 1)
+    truncated_as_terminal[2] = True
+    # The batch exercises every branch: each wrong variant gives a clearly different loss.
+    wrong_q = [hand_targets(agent, batch, not clipped)["loss_q"],
+               hand_targets(agent, batch, clipped, done=batch["terminated"])["loss_q"],
+               hand_targets(agent, batch, clipped, done=np.ones(B, bool))["loss_q"],
+               hand_targets(agent, batch, clipped, done=np.zeros(B, bool))["loss_q"],
+               hand_targets(agent, batch, clipped, done=truncated_as_terminal)["loss_q"]]
+    wrong_r = [hand_targets(agent, batch, not clipped)["loss_r"],
+               hand_targets(agent, batch, clipped, done=batch["terminated"])["loss_r"],
+               hand_targets(agent, batch, clipped, mask_on_policy=False)["loss_r"],
+               hand_targets(agent, batch, clipped, done=truncated_as_terminal)["loss_r"]]
+    assert 0 < exp["mask"].sum() < B
+    for w in wrong_q:  # 10x the tolerance of the comparison below
+        assert abs(w - exp["loss_q"]) > 1e-4 * exp["loss_q"]
+    for w in wrong_r:
+        assert abs(w - exp["loss_r"]) > 1e-4 * exp["loss_r"]
+
+    losses = agent.update(batch)
+    assert set(losses) == {"loss_q", "loss_r"}
+    np.testing.assert_allclose(losses["loss_q"], exp["loss_q"], rtol=1e-5)
+    np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5)
+
+
+@settings(deadline=None, max_examples=60)
+@given(seed=st.integers(0, 2**32 - 1), clipped=st.booleans(),
+       terminated=st.lists(st.booleans(), min_size=B, max_size=B),
+       r_g=st.lists(st.booleans(), min_size=B, max_size=B),
+       actions=st.lists(st.integers(0, N_ACTIONS - 1), min_size=B, max_size=B))
+def test_update_losses_random_batches(seed, clipped, terminated, r_g, actions):
+    agent = make_agent(clipped, seed % 1000)
+    batch = make_batch(agent, seed)
+    batch.update(terminated=np.array(terminated), r_g=np.array(r_g, np.float32),
+                 a=np.array(actions, np.int64))
+    exp = hand_targets(agent, batch, clipped)
+    losses = agent.update(batch)
+    np.testing.assert_allclose(losses["loss_q"], exp["loss_q"], rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5, atol=1e-8)
+
+
+def adam_step_expected(grad, lr, v0, b1=0.9, b2=0.999, eps=1e-8):
+    """The parameter change of Adam's first step from m = 0, v = v0."""
+    m = (1 - b1) * grad
+    v = b2 * v0 + (1 - b2) * grad ** 2
+    return -lr * (m / (1 - b1)) / (np.sqrt(v / (1 - b2)) + eps)
+
+
+@pytest.mark.parametrize("clipped", [True, False])
+def test_update_gradient_step_and_polyak(clipped):
+    """The parameter change equals Adam's step on the central-difference gradient of the
+    hand-computed losses (Adam's second moment preset to 1 so the step is ~linear in the
+    gradient and its size is checked, not just its sign); then targets move by Polyak."""
+    lr, tau = 0.05, 0.1
+    agent = make_agent(clipped, 7, lr=lr, tau=tau)
+    batch = make_batch(agent, 7)
+    exp = hand_targets(agent, batch, clipped)
+    g_q = fd_grad(agent.Q.online, exp["x"], batch["a"], exp["y_q"], np.ones(B))
+    g_r = fd_grad(agent.R.online, exp["x"], batch["a"], exp["y_r"], exp["mask"])
+    before = {k: (td.online.flat.astype(np.float64), td.target.flat.astype(np.float64))
+              for k, td in (("Q", agent.Q), ("R", agent.R))}
+    for td in (agent.Q, agent.R):
+        for v in td.opt.v:
+            v[...] = 1.0
+
+    agent.update(batch)
+
+    for key, td, grad in (("Q", agent.Q, g_q), ("R", agent.R, g_r)):
+        online0, target0 = before[key]
+        step = adam_step_expected(grad, lr, 1.0)
+        assert np.abs(step).max() > 1e-4  # the check below is not vacuous
+        moved = td.online.flat.astype(np.float64) - online0
+        np.testing.assert_allclose(moved, step, rtol=2e-3, atol=3e-7, err_msg=key)
+        # target <- tau * online(after the step) + (1 - tau) * target
+        expected_target = tau * td.online.flat.astype(np.float64) + (1 - tau) * target0
+        np.testing.assert_allclose(td.target.flat, expected_target, rtol=1e-6, atol=1e-7,
+                                   err_msg=key)
+        assert np.abs(td.target.flat - target0).max() > 1e-3
+    # the R gradient ignores off-policy rows entirely: an R step with the unmasked loss differs
+    g_r_all = fd_grad(agent.R.online, exp["x"], batch["a"], exp["y_r"], np.ones(B))
+    assert np.abs(g_r_all - g_r).max() > 1e-3
+
+
+def test_update_first_adam_step_sign():
+    """With the optimiser's real initial state the first step is -lr g / (|g| + eps)."""
+    lr = 1e-3
+    agent = make_agent(True, 3, lr=lr)
+    batch = make_batch(agent, 3)
+    exp = hand_targets(agent, batch, True)
+    g_q = fd_grad(agent.Q.online, exp["x"], batch["a"], exp["y_q"], np.ones(B))
+    g_r = fd_grad(agent.R.online, exp["x"], batch["a"], exp["y_r"], exp["mask"])
+    q0, r0 = agent.Q.online.flat.astype(np.float64), agent.R.online.flat.astype(np.float64)
+    agent.update(batch)
+    for grad, net, p0 in ((g_q, agent.Q.online, q0), (g_r, agent.R.online, r0)):
+        moved = net.flat.astype(np.float64) - p0
+        big = np.abs(grad) > 1e-4
+        assert big.sum() > 10
+        np.testing.assert_allclose(moved[big], -lr * np.sign(grad[big]), rtol=2e-3)
+        assert np.all(np.abs(moved[~big]) <= lr * 1.001)
+        assert np.all(moved[grad == 0] == 0)  # parameters the loss does not depend on
+
+
+def test_dqn_baseline_update():
+    """goal_conditioned=False: no R, goal replaced by zeros, reward = r, done = terminated only
+    (r_g in the batch is ignored), through the same update."""
+    agent = make_agent(True, 5, goal_conditioned=False)
+    twin = make_agent(True, 5, goal_conditioned=False)
+    assert agent.R is None
+    np.testing.assert_array_equal(agent.Q.online.flat, twin.Q.online.flat)
+    batch = make_batch(agent, 5)
+    exp = hand_targets(agent, batch, True, goal_conditioned=False)
+    # Sanity: using the goal-conditioned reward / done / goal would give a different loss.
+    gc_like = dict(batch, r=batch["r_g"])
+    assert abs(hand_targets(agent, gc_like, True, goal_conditioned=False)["loss_q"]
+               - exp["loss_q"]) > 1e-3 * exp["loss_q"]
+    assert abs(hand_targets(agent, batch, True, goal_conditioned=False,
+                            done=batch["terminated"] | (batch["r_g"] == 1))["loss_q"]
+               - exp["loss_q"]) > 1e-3 * exp["loss_q"]
+    target0 = agent.Q.target.flat.astype(np.float64)
+    losses = agent.update(batch)
+    assert set(losses) == {"loss_q"}
+    np.testing.assert_allclose(losses["loss_q"], exp["loss_q"], rtol=1e-5)
+    np.testing.assert_allclose(agent.Q.target.flat,
+                               0.1 * agent.Q.online.flat.astype(np.float64) + 0.9 * target0,
+                               rtol=1e-6, atol=1e-7)
+    # the batch's goal and r_g do not matter at all
+    other = dict(batch, g=batch["g"] + 5.0, r_g=1.0 - batch["r_g"])
+    twin_losses = twin.update(other)
+    assert twin_losses == losses
+    np.testing.assert_array_equal(twin.Q.online.flat, agent.Q.online.flat)
+    np.testing.assert_array_equal(twin.Q.target.flat, agent.Q.target.flat)
+
+
+def test_act_greedy_and_epsilon():
+    agent = make_agent(True, 0)
+    rng = np.random.default_rng(0)
+    s, g = np.array([0.3, -0.2], np.float32), np.array([1.0, 0.5], np.float32)
+    q = agent.Q.online(np.concatenate([s, g])[None])[0]
+    np.testing.assert_array_equal(agent.q_values(s, g)[0], q)
+    assert agent.act(s, g) == int(np.argmax(q))
+    acts = [agent.act(s, g, rng, epsilon=1.0) for _ in range(600)]
+    counts = np.bincount(acts, minlength=N_ACTIONS)
+    assert np.all(counts > 140)
+
+
+# ---- integration on CartPole -------------------------------------------------------------
+
+def test_goal_scale_cartpole():
+    env = gym.make("CartPole-v1")
+    delta = goal_scale(env, np.random.default_rng(0), steps=1500)
+    assert delta.dtype == np.float32 and delta.shape == env.observation_space.shape
+    assert np.all(delta > 0)
+    # an independent estimate of the mean |s_{t+1} - s_t| under random actions agrees
+    rng = np.random.default_rng(123)
+    s, _ = env.reset(seed=99)
+    total, n = np.zeros(4), 0
+    for _ in range(1500):
+        s2, _, term, trunc, _ = env.step(int(rng.integers(2)))
+        total += np.abs(s2 - s)
+        n += 1
+        s = env.reset()[0] if term or trunc else s2
+    np.testing.assert_allclose(delta, total / n, rtol=0.25)
+
+
+def test_goal_scale_rejects_constant_component():
+    env = gym.wrappers.TransformObservation(
+        gym.make("CartPole-v1"), lambda o: np.append(o, np.float32(1.0)),
+        gym.spaces.Box(-np.inf, np.inf, (5,), np.float32))
+    with pytest.raises(ValueError):
+        goal_scale(env, np.random.default_rng(0), steps=50)
+
+
+def check_chain(buf, lo, hi):
+    np.testing.assert_array_equal(buf.s[lo + 1:hi], buf.s2[lo:hi - 1])
+
+
+def cartpole_failed(env, s2):
+    """CartPole's own termination condition on the next states (independent of the flag)."""
+    u = env.unwrapped
+    return (np.abs(s2[:, 0]) > u.x_threshold) | (np.abs(s2[:, 2]) > u.theta_threshold_radians)
+
+
+def test_goal_episode_cartpole():
+    limit = 12  # a short time limit, so some episodes end by truncation
+    env = gym.make("CartPole-v1", max_episode_steps=limit)
+    rng = np.random.default_rng(0)
+    cfg = Config(hidden=(16,), batch_size=8, her_k=4, epsilon=0.3)
+    agent = Agent(4, 2, cfg, rng)
+    delta = goal_scale(env, rng, steps=300)
+    buf = ReplayBuffer(5000, 4)
+    n_before = 0
+    params0 = agent.Q.online.flat.copy()
+    ends = set()
+    for _ in range(10):
+        steps, hit = goal_episode(env, agent, buf, delta, rng)
+        assert 1 <= steps <= limit
+        assert len(buf) == n_before + steps
+        lo, hi = n_before, n_before + steps
+        check_chain(buf, lo, hi)  # one episode: s_{t+1} of a row is s of the next
+        g = buf.g[lo:hi]
+        np.testing.assert_array_equal(buf.r_g[lo:hi], reached(buf.s2[lo:hi], g, delta))
+        # goals: one common episode goal, or a state t' in [t+1, t+K] of this episode
+        states = np.concatenate([buf.s[lo:hi], buf.s2[hi - 1:hi]])
+        from_episode = np.array([any(np.array_equal(g[t], states[u])
+                                     for u in range(t + 1, min(t + cfg.her_k, steps) + 1))
+                                 for t in range(steps)])
+        others = g[~from_episode]
+        if len(others):
+            assert np.all(others == others[0])
+            assert not np.any(np.all(states == others[0], axis=1))
+            # the goal-reached flag agrees with the last state and the real goal
+            assert hit == bool(reached(states[-1], others[0], delta))
+        # terminated is the environment's own termination only (truncation stays False)
+        failed = cartpole_failed(env, buf.s2[lo:hi])
+        np.testing.assert_array_equal(buf.terminated[lo:hi], failed)
+        assert not failed[:-1].any()
+        if hit:
+            ends.add("hit")
+        elif failed[-1]:
+            ends.add("terminated")
+        else:
+            assert steps == limit
+            ends.add("truncated")
+        n_before = hi
+    assert {"terminated", "truncated"} <= ends, ends
+    # the buffer exceeded batch_size during collection, so updates happened
+    assert not np.array_equal(agent.Q.online.flat, params0)
+
+
+def test_goal_episode_max_steps_and_no_learning():
+    env = gym.make("CartPole-v1")
+    rng = np.random.default_rng(4)
+    cfg = Config(hidden=(8,), batch_size=4)
+    agent = Agent(4, 2, cfg, rng)
+    delta = np.full(4, 1e-4, np.float32)  # goals (almost) never reached
+    buf = ReplayBuffer(100, 4)
+    params0 = agent.Q.online.flat.copy(), agent.R.online.flat.copy()
+    for k in range(3):
+        n = len(buf)
+        steps, hit = goal_episode(env, agent, buf, delta, rng, max_steps=5, learn=False)
+        assert steps == 5 and not hit  # CartPole cannot fail within 5 steps from reset
+        assert len(buf) == n + 5
+        assert not buf.terminated[n:n + 5].any()  # cut short by max_steps: not terminal
+    np.testing.assert_array_equal(agent.Q.online.flat, params0[0])
+    np.testing.assert_array_equal(agent.R.online.flat, params0[1])
+
+
+def test_dqn_episode_cartpole():
+    limit = 15
+    env = gym.make("CartPole-v1", max_episode_steps=limit)
+    rng = np.random.default_rng(1)
+    cfg = Config(hidden=(16,), batch_size=8, epsilon=0.5)
+    agent = Agent(4, 2, cfg, rng, goal_conditioned=False)
+    buf = ReplayBuffer(5000, 4)
+    params0 = agent.Q.online.flat.copy()
+    total, ends = 0, set()
+    for _ in range(8):
+        steps, ret = dqn_episode(env, agent, buf, rng)
+        lo, hi = total, total + steps
+        total = hi
+        assert len(buf) == total
+        assert 1 <= steps <= limit
+        np.testing.assert_allclose(ret, buf.r[lo:hi].sum())
+        assert ret == steps  # CartPole gives +1 per step
+        check_chain(buf, lo, hi)
+        assert np.all(buf.g[lo:hi] == 0) and np.all(buf.r_g[lo:hi] == 0)
+        failed = cartpole_failed(env, buf.s2[lo:hi])
+        np.testing.assert_array_equal(buf.terminated[lo:hi], failed)
+        assert failed[-1] or steps == limit
+        ends.add("terminated" if failed[-1] else "truncated")
+    assert ends == {"terminated", "truncated"}, ends
+    assert not np.array_equal(agent.Q.online.flat, params0)
+    # max_steps cuts an episode short without marking it terminal
+    steps, _ = dqn_episode(env, agent, buf, rng, max_steps=3)
+    assert steps == 3 and len(buf) == total + 3 and not buf.terminated[total:total + 3].any()
+
+
+def test_gc_evaluate_bounds():
+    env = gym.make("CartPole-v1")
+    rng = np.random.default_rng(2)
+    agent = Agent(4, 2, Config(hidden=(8,)), rng)
+    delta = goal_scale(env, rng, steps=200)
+    true, estimate = gcplan.gc_evaluate(env, agent, delta, rng, episodes=3)
+    assert 0.0 <= true <= agent.cfg.gamma
+    assert np.isfinite(estimate)

@@ -1,0 +1,296 @@
+"""Tests of the ring replay buffer, HER goal relabeling and episode storing (replay.py)."""
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gcplan import reached
+from replay import ReplayBuffer, her_goals, store_episode
+
+
+# ---- ring buffer ---------------------------------------------------------------------------
+
+def tagged(ids, dim):
+    """Transitions whose every field encodes a unique integer id."""
+    ids = np.asarray(ids)
+    s = ids[:, None] + np.zeros((1, dim))
+    return dict(s=s, a=ids, r=0.5 * ids, r_g=(ids % 2).astype(float), s2=s + 0.25,
+                g=s - 0.25, terminated=(ids % 3 == 0))
+
+
+def add_tagged(buf, ids, dim):
+    t = tagged(ids, dim)
+    buf.add(t["s"], t["a"], t["r"], t["r_g"], t["s2"], t["g"], t["terminated"])
+
+
+def check_consistent(rows, dim):
+    """Every row of a dict of arrays is a whole stored transition (no mixing of fields)."""
+    ids = rows["a"]
+    exp = tagged(ids, dim)
+    for key in exp:
+        np.testing.assert_array_equal(rows[key], exp[key].astype(rows[key].dtype), err_msg=key)
+    return ids
+
+
+@settings(deadline=None, max_examples=60)
+@given(capacity=st.integers(1, 12), dim=st.integers(1, 3),
+       chunks=st.lists(st.integers(0, 12), min_size=1, max_size=8))
+def test_ring_buffer_overwrites_oldest_in_order(capacity, dim, chunks):
+    buf = ReplayBuffer(capacity, dim)
+    history = []
+    for n in chunks:
+        n = min(n, capacity)
+        ids = np.arange(len(history), len(history) + n)
+        add_tagged(buf, ids, dim)
+        history.extend(ids.tolist())
+        assert len(buf) == min(len(history), capacity)
+    kept = history[-capacity:] if history else []
+    assert len(buf) == len(kept)
+    stored = {"s": buf.s, "a": buf.a, "r": buf.r, "r_g": buf.r_g, "s2": buf.s2, "g": buf.g,
+              "terminated": buf.terminated}
+    rows = {k: v[:len(buf)] for k, v in stored.items()}
+    ids = check_consistent(rows, dim)
+    # the oldest were overwritten, in insertion order: id i sits at slot i % capacity
+    assert sorted(ids.tolist()) == kept
+    for i in kept:
+        assert buf.a[i % capacity] == i
+
+
+def test_sample_shapes_dtypes_and_only_stored_rows():
+    dim = 3
+    buf = ReplayBuffer(10, dim)
+    add_tagged(buf, np.arange(1, 5), dim)  # only 4 of 10 slots filled, ids 1..4
+    rng = np.random.default_rng(0)
+    batch = buf.sample(500, rng)
+    assert set(batch) == {"s", "a", "r", "r_g", "s2", "g", "terminated"}
+    for key in ("s", "s2", "g"):
+        assert batch[key].shape == (500, dim) and batch[key].dtype == np.float32
+    for key in ("r", "r_g"):
+        assert batch[key].shape == (500,) and batch[key].dtype == np.float32
+    assert batch["a"].shape == (500,) and batch["a"].dtype == np.int64
+    assert batch["terminated"].shape == (500,) and batch["terminated"].dtype == np.bool_
+    ids = check_consistent(batch, dim)
+    # never an empty slot (id 0 would come from a zero row), every stored row appears
+    assert set(ids.tolist()) == {1, 2, 3, 4}
+    counts = np.bincount(ids, minlength=5)[1:]
+    assert np.all(np.abs(counts - 125) < 5 * np.sqrt(500 * 0.25 * 0.75))
+    # the minibatch is a copy: writing into it leaves the buffer alone
+    batch["s"][:] = -1
+    assert np.all(buf.s[:4] >= 1)
+
+
+def test_sample_after_wrap_uses_whole_buffer():
+    dim = 2
+    buf = ReplayBuffer(6, dim)
+    for start in range(0, 20, 4):
+        add_tagged(buf, np.arange(start, start + 4), dim)
+    ids = check_consistent(buf.sample(2000, np.random.default_rng(1)), dim)
+    assert set(ids.tolist()) == set(range(14, 20))
+
+
+@settings(deadline=None, max_examples=40)
+@given(size=st.integers(1, 15), n=st.integers(1, 20), seed=st.integers(0, 2**32 - 1))
+def test_sample_states_distinct_stored(size, n, seed):
+    dim = 2
+    buf = ReplayBuffer(15, dim)
+    add_tagged(buf, np.arange(100, 100 + size), dim)
+    states = buf.sample_states(n, np.random.default_rng(seed))
+    assert states.shape == (min(n, size), dim) and states.dtype == np.float32
+    ids = states[:, 0].astype(int)
+    assert len(set(ids.tolist())) == len(ids)  # distinct
+    assert set(ids.tolist()) <= set(range(100, 100 + size))  # stored
+    np.testing.assert_array_equal(states, ids[:, None] + np.zeros((1, dim)))
+    states[:] = -5  # a copy
+    assert np.all(buf.s[:size] >= 100)
+
+
+def test_sample_states_is_random_subset():
+    buf = ReplayBuffer(50, 1)
+    add_tagged(buf, np.arange(50), 1)
+    rng = np.random.default_rng(0)
+    picks = np.concatenate([buf.sample_states(5, rng)[:, 0] for _ in range(400)]).astype(int)
+    counts = np.bincount(picks, minlength=50)
+    assert counts.min() > 10 and counts.max() < 75  # mean 40
+
+
+def test_reward_range_only_stored_rows():
+    buf = ReplayBuffer(6, 1)
+    s = np.zeros((4, 1))
+    buf.add(s, np.zeros(4, int), [3.0, 5.0, 4.0, 2.5], np.zeros(4), s, s, np.zeros(4, bool))
+    assert buf.reward_range() == (2.5, 5.0)  # the empty slots' zeros are not rewards
+    buf.add(s, np.zeros(4, int), [-1.0, 7.0, 6.0, 6.0], np.zeros(4), s, s, np.zeros(4, bool))
+    # wrapped: 3.0 and 5.0 were overwritten; 4.0, 2.5, -1, 7, 6, 6 remain
+    assert buf.reward_range() == (-1.0, 7.0)
+    buf.add(s[:3], np.zeros(3, int), [4.5, 4.5, 4.5], np.zeros(3), s[:3], s[:3], np.zeros(3, bool))
+    assert buf.reward_range() == (4.5, 7.0)  # -1 was overwritten too; 7, 6, 6 remain
+
+
+def test_buffer_errors():
+    with pytest.raises(ValueError):
+        ReplayBuffer(0, 2)
+    buf = ReplayBuffer(3, 2)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError):
+        buf.sample(4, rng)
+    with pytest.raises(ValueError):
+        buf.sample_states(2, rng)
+    with pytest.raises(ValueError):
+        add_tagged(buf, np.arange(4), 2)
+    assert len(buf) == 0
+    add_tagged(buf, np.arange(3), 2)
+    assert len(buf) == 3
+
+
+# ---- HER relabeling ------------------------------------------------------------------------
+
+def episode(T, dim):
+    """States whose first component identifies the time step, and a goal that is none of them."""
+    states = np.arange(T + 1, dtype=np.float32)[:, None] + np.zeros((1, dim), np.float32)
+    states[:, 1:] += 0.5
+    goal = np.full(dim, -3.0, np.float32)
+    return states, goal
+
+
+@settings(deadline=None, max_examples=100)
+@given(T=st.integers(1, 60), K=st.integers(1, 20), dim=st.integers(1, 4),
+       seed=st.integers(0, 2**32 - 1))
+def test_her_goals_window_and_kept_goals(T, K, dim, seed):
+    states, goal = episode(T, dim)
+    goals, source = her_goals(states, goal, K, np.random.default_rng(seed))
+    assert goals.shape == (T, dim) and source.shape == (T,)
+    assert goals.dtype == states.dtype
+    t = np.arange(T)
+    kept = source == -1
+    np.testing.assert_array_equal(goals[kept], np.broadcast_to(goal, (kept.sum(), dim)))
+    relabeled = ~kept
+    tp = source[relabeled]
+    assert np.all(tp >= t[relabeled] + 1)
+    assert np.all(tp <= np.minimum(t[relabeled] + K, T))
+    # the relabeled goal is that state of this same episode
+    np.testing.assert_array_equal(goals[relabeled], states[tp])
+    # and it is recognisably a state of the episode (its time index), not the episode goal
+    np.testing.assert_array_equal(goals[relabeled, 0].astype(int), tp)
+    if K == 1:
+        np.testing.assert_array_equal(tp, t[relabeled] + 1)
+
+
+def test_her_goals_keep_fraction_binomial():
+    rng = np.random.default_rng(0)
+    states, goal = episode(200, 2)
+    for p_keep, reps in ((0.5, 100), (0.2, 50)):
+        kept = np.concatenate([her_goals(states, goal, 5, rng, p_keep=p_keep)[1] == -1
+                               for _ in range(reps)])
+        n = kept.size
+        assert abs(kept.mean() - p_keep) < 5 * np.sqrt(p_keep * (1 - p_keep) / n), kept.mean()
+
+
+def test_her_goals_default_keep_fraction_is_half():
+    rng = np.random.default_rng(1)
+    states, goal = episode(500, 1)
+    kept = np.concatenate([her_goals(states, goal, 3, rng)[1] == -1 for _ in range(40)])
+    assert abs(kept.mean() - 0.5) < 5 * np.sqrt(0.25 / kept.size)
+
+
+def test_her_future_index_uniform_over_window():
+    """Pool relabeled draws by window size w = min(t+K, T) - t; within each, t' - t is uniform
+    on 1..w (chi-square with a loose bound)."""
+    T, K = 40, 7
+    states, goal = episode(T, 1)
+    rng = np.random.default_rng(0)
+    t = np.arange(T)
+    window = np.minimum(t + K, T) - t
+    counts = np.zeros((K + 1, K + 1))
+    for _ in range(1500):
+        _, source = her_goals(states, goal, K, rng)
+        rel = source >= 0
+        np.add.at(counts, (window[rel], source[rel] - t[rel]), 1)
+    for w in range(1, K + 1):
+        row = counts[w, 1:w + 1]
+        assert counts[w, w + 1:].sum() == 0 and counts[w, 0] == 0
+        if w == 1:
+            assert row[0] > 0
+            continue
+        expected = row.sum() / w
+        assert expected > 100
+        chi2 = np.sum((row - expected) ** 2 / expected)
+        # dof w-1 <= 6; 45 is far in the tail (p < 1e-7)
+        assert chi2 < 45, (w, row)
+    # the full window t' = t+1..t+K is all used
+    assert np.all(counts[K, 1:] > 0)
+
+
+@pytest.mark.parametrize("T,K", [(0, 3), (5, 0)])
+def test_her_goals_errors(T, K):
+    states, goal = episode(max(T, 0), 2)
+    with pytest.raises(ValueError):
+        her_goals(states[:T + 1], goal, K, np.random.default_rng(0))
+
+
+# ---- store_episode ------------------------------------------------------------------------
+
+@settings(deadline=None, max_examples=100)
+@given(T=st.integers(1, 40), K=st.integers(1, 10), dim=st.integers(1, 4),
+       seed=st.integers(0, 2**32 - 1), ends=st.sampled_from(["terminated", "truncated"]))
+def test_store_episode_labels(T, K, dim, seed, ends):
+    rng = np.random.default_rng(seed)
+    delta = rng.uniform(0.2, 2.0, size=dim).astype(np.float32)
+    states = np.cumsum(rng.normal(size=(T + 1, dim)) * delta, axis=0).astype(np.float32)
+    goal = (states[-1] + 0.3 * delta * rng.normal(size=dim)).astype(np.float32)
+    actions = rng.integers(0, 3, size=T)
+    rewards = rng.normal(size=T)
+    terminated = np.zeros(T, bool)
+    if ends == "terminated":
+        terminated[-1] = True
+
+    buf = ReplayBuffer(100, dim)
+    store_episode(buf, states, actions, rewards, terminated, goal, K, rng,
+                  lambda s, g: reached(s, g, delta))
+    assert len(buf) == T
+    np.testing.assert_array_equal(buf.s[:T], states[:-1])
+    np.testing.assert_array_equal(buf.s2[:T], states[1:])
+    np.testing.assert_array_equal(buf.a[:T], actions)
+    np.testing.assert_allclose(buf.r[:T], rewards, rtol=1e-6)
+    np.testing.assert_array_equal(buf.terminated[:T], terminated)  # truncation stays False
+
+    g = buf.g[:T]
+    # r_g agrees with the ellipsoid reach test on what was stored
+    expect = (np.sum(((buf.s2[:T].astype(np.float64) - g) / delta) ** 2, axis=1) <= 1.0)
+    assert set(np.unique(buf.r_g[:T]).tolist()) <= {0.0, 1.0}
+    np.testing.assert_array_equal(buf.r_g[:T], expect.astype(np.float32))
+    # every goal is either the episode goal or a state s_{t'} with t' in [t+1, min(t+K, T)]
+    for t in range(T):
+        if np.array_equal(g[t], goal):
+            continue
+        window = states[t + 1:min(t + K, T) + 1]
+        assert np.any(np.all(window == g[t], axis=1)), t
+        if np.array_equal(g[t], states[t + 1]):
+            assert buf.r_g[t] == 1.0  # hindsight goal one step ahead is reached
+    if K == 1:
+        relabeled = ~np.all(g == goal, axis=1)
+        np.testing.assert_array_equal(g[relabeled], states[1:][relabeled])
+        assert np.all(buf.r_g[:T][relabeled] == 1.0)
+
+
+def test_store_episode_appends_and_reaches_real_goal():
+    rng = np.random.default_rng(0)
+    dim, T = 2, 30
+    delta = np.array([1.0, 0.5], np.float32)
+    states = np.stack([np.arange(T + 1) * 3.0, np.zeros(T + 1)], 1).astype(np.float32)
+    goal = states[-1] + np.array([0.5, 0.0], np.float32)  # only s_T reaches it
+    buf = ReplayBuffer(1000, dim)
+    n_keep_last = 0
+    for ep in range(20):
+        store_episode(buf, states, np.zeros(T, int), np.ones(T), np.zeros(T, bool), goal, 4,
+                      rng, lambda s, g: reached(s, g, delta))
+        assert len(buf) == (ep + 1) * T
+        last = slice(ep * T, (ep + 1) * T)
+        g, rg = buf.g[last], buf.r_g[last]
+        kept = np.all(g == goal, axis=1)
+        # with the real goal only the final transition is rewarded
+        np.testing.assert_array_equal(rg[kept], (np.arange(T) == T - 1)[kept])
+        # relabeled goals are reached iff t' = t + 1 (states are 3 apart)
+        hit = np.all(g == states[1:], axis=1)
+        np.testing.assert_array_equal(rg[~kept], hit[~kept].astype(np.float32))
+        n_keep_last += kept[-1]
+        assert not buf.terminated[last].any()
+    assert 0 < n_keep_last < 20
