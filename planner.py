@@ -14,8 +14,8 @@ import numpy as np
 
 def _check_matrix(name, M, shape=None):
     M = np.asarray(M)
-    if M.ndim != 2 or M.shape[0] != M.shape[1] or (shape is not None and M.shape != shape):
-        want = f"{shape}" if shape is not None else "square (N, N)"
+    if M.ndim != 2 or M.shape[0] != M.shape[1] or M.size == 0 or (shape is not None and M.shape != shape):
+        want = f"{shape}" if shape is not None else "square (N, N) with N >= 1"
         raise ValueError(f"{name} must be {want}, got shape {M.shape}")
     if not np.all(np.isfinite(M)):
         raise ValueError(f"{name} has non-finite entries")
@@ -36,10 +36,10 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", tol=
     solver="iterate": the paper's iteration of the update rule from v = 0 until no entry
       changes by more than `tol`, at most `max_iters` times. Eq. 3 is a contraction
       (factor max V < 1) and converges; Eq. 7 need not, and may cycle.
-    solver="policy": policy iteration with the same fixed points: fix the selection j*,
-      evaluate it exactly (a linear solve), re-select with the online values, until the
-      selection repeats. For Eq. 3 this is exact policy iteration; for Eq. 7 it stops on
-      a cycle, and the values returned are still the exact evaluation of one selection.
+    solver="policy": exact policy iteration of Eq. 3 with the online values (evaluate a
+      selection j* by a linear solve, re-select, until the selection repeats); with
+      targets its final selection is then evaluated exactly with the min, as in Eq. 7.
+      Always converges, and the values are those of one concrete waypoint plan.
 
     Non-convergence is reported with a RuntimeWarning. With `return_info` also returns
     {"iterations", "converged", "change"}.
@@ -63,6 +63,8 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", tol=
             raise ValueError(f"edges must be {R.shape}, got shape {edges.shape}")
         edges = edges | ~edges.any(axis=1, keepdims=True)
         R = np.where(edges, R, -np.inf)  # excluded from the max, never selected
+    if max_iters < 1:
+        raise ValueError(f"max_iters must be positive, got {max_iters}")
     if solver not in ("iterate", "policy"):
         raise ValueError(f"solver must be 'iterate' or 'policy', got {solver!r}")
     step = _policy_iteration if solver == "policy" else _value_iteration
@@ -103,23 +105,30 @@ def _value_iteration(R, V, R_eval, V_eval, tol, max_iters):
     return v, {"iterations": max_iters, "converged": False, "change": change}
 
 
+def _evaluate(R, V, best):
+    """The exact value of a fixed selection: solve v = R[i, j*] + V[i, j*] v[j*]."""
+    rows = np.arange(len(R))
+    A = np.eye(len(R))
+    A[rows, best] -= V[rows, best]
+    return np.linalg.solve(A, R[rows, best].astype(np.float64))
+
+
 def _policy_iteration(R, V, R_eval, V_eval, tol, max_iters):
-    """Select j* with the online values, solve v = R_eval[i, j*] + V_eval[i, j*] v[j*]
-    exactly, repeat until a selection comes back (converged if it is the last one)."""
-    n = len(R)
-    rows = np.arange(n)
-    v, seen, best = np.zeros(n), {}, None
-    for it in range(1, max_iters + 1):
+    """Exact policy iteration of Eq. 3 on the online (R, V): evaluate the selection j*
+    exactly, re-select j* = argmax_j R + V v, stop when the selection repeats. With
+    targets, the selection so found is then evaluated once, exactly, with the min
+    (R_eval, V_eval): selection and evaluation stay decoupled as in Eq. 7, and there is
+    no loop between them that could cycle."""
+    v, seen, converged = np.zeros(len(R)), set(), False
+    for _ in range(max_iters):
         best = _select(R, V, v)
-        key = best.tobytes()
-        if key in seen:
-            return v, {"iterations": it - 1, "converged": seen[key] == it - 1,
-                       "change": 0.0 if seen[key] == it - 1 else np.inf}
-        seen[key] = it
-        A = np.eye(n)
-        A[rows, best] -= V_eval[rows, best]
-        v = np.linalg.solve(A, R_eval[rows, best].astype(np.float64))
-    return v, {"iterations": max_iters, "converged": False, "change": np.inf}
+        if best.tobytes() in seen:
+            converged = True
+            break
+        seen.add(best.tobytes())
+        v = _evaluate(R, V, best)
+    v = _evaluate(R_eval, V_eval, best)
+    return v, {"iterations": len(seen), "converged": converged, "change": 0.0 if converged else np.inf}
 
 
 def reward_bounds(V, r_lo, r_hi, gamma):

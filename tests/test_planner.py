@@ -1,0 +1,591 @@
+"""Tests of the waypoint planner `planner.solve` (Sec. 3.3 Eq. 1-3, Sec. 3.4 Eq. 7,
+Appendix B) against the exact tabular toolkit in tests/tabular.py.
+
+R[i, j] = R_{w_j}(w_i), V[i, j] = V_{w_j}(w_i) = E[gamma^T]. Without targets solve returns
+the fixed point of v[i] = max_j R[i, j] + V[i, j] v[j] (Eq. 3); with targets Eq. 7.
+
+All calls pass `tol` / `max_iters` by keyword. The tests whose claims do not depend on
+the iteration scheme run for both solvers ("iterate", the paper's; "policy").
+"""
+import contextlib
+import itertools
+import os
+import sys
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import tabular as T  # noqa: E402
+
+import planner  # noqa: E402
+
+TOL = 1e-10  # tight tolerance for comparisons with exact tabular values
+
+SOLVERS = ["iterate", "policy"]
+
+
+def solve(R, V, R_target=None, V_target=None, solver="iterate", **kw):
+    return planner.solve(R, V, R_target, V_target, solver=solver, **kw)
+
+
+@contextlib.contextmanager
+def strict(solver):
+    """A context in which a non-convergence RuntimeWarning is an error: Eq. 3 is a
+    max(V)-contraction, so the paper's iteration must converge, and so must exact policy
+    iteration (solver="policy"), ties included."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        yield
+
+
+def solve_quiet(*args, **kw):
+    """solve with its non-convergence RuntimeWarning silenced (Eq. 7 need not converge)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return solve(*args, **kw)
+
+
+def bellman(R, V, v):
+    """(T v)[i] = max_j R[i, j] + V[i, j] v[j] (Eq. 3)."""
+    return np.max(R + V * v[None, :], axis=1)
+
+
+def sub_waypoints(rng, S):
+    """A random non-empty sorted subset of the states."""
+    k = int(rng.integers(1, S + 1))
+    return np.sort(rng.choice(S, size=k, replace=False))
+
+
+seeds = st.integers(0, 2**32 - 1)
+n_states = st.integers(2, 7)
+n_actions = st.integers(2, 3)
+gammas = st.floats(0.5, 0.95)
+n_terminals = st.integers(0, 2)
+solvers = pytest.mark.parametrize("solver", SOLVERS)
+SETTINGS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+# ---- 0. the toolkit itself -------------------------------------------------------------
+
+@settings(max_examples=40, **SETTINGS)
+@given(seed=seeds, S=st.integers(2, 4), A=st.integers(2, 3), gamma=gammas,
+       n_terminal=st.integers(0, 1), deterministic=st.booleans())
+def test_toolkit_optimal_policies_beat_every_deterministic_policy(
+        seed, S, A, gamma, n_terminal, deterministic):
+    """Brute force over all A^S deterministic policies: optimal_goal_policy attains
+    max_pi V_g^pi(s) for every s (it is optimal in M_g), optimal_value attains
+    max_pi V^pi(s), and 0 <= V_g <= gamma."""
+    A = min(A, S)
+    mdp = (T.random_deterministic_mdp(seed, S, A, n_terminal) if deterministic
+           else T.random_stochastic_mdp(seed, S, A, n_terminal))
+    all_pis = [np.array(p) for p in itertools.product(range(A), repeat=S)]
+    v_star = T.optimal_value(mdp, gamma)
+    best_ext = np.max([T.policy_value(mdp, p, gamma) for p in all_pis], axis=0)
+    np.testing.assert_allclose(v_star, best_ext, rtol=1e-9, atol=1e-12)
+    assert np.all(v_star[mdp.terminal] == 0)
+    for g in range(S):
+        _, Vg = T.goal_values(mdp, T.optimal_goal_policy(mdp, g, gamma), g, gamma)
+        best = np.max([T.goal_values(mdp, p, g, gamma)[1] for p in all_pis], axis=0)
+        np.testing.assert_allclose(Vg, best, rtol=1e-9, atol=1e-12)
+        assert np.all(Vg >= 0) and np.all(Vg <= gamma + 1e-12)
+        assert np.all(Vg[mdp.terminal] == 0)
+
+
+def test_toolkit_goal_values_by_hand():
+    """Two states, 0 -> 1 -> 0 deterministically (one action), r = (1, 2), gamma = 0.5.
+    Goal 1 from 0: one step, V = 0.5, R = 1. Goal 0 from 0 (re-entry): two steps,
+    V = 0.25, R = 1 + 0.5 * 2 = 2."""
+    P = np.zeros((2, 1, 2))
+    P[0, 0, 1] = P[1, 0, 0] = 1.0
+    mdp = T.MDP(P, np.array([[1.0], [2.0]]), np.array([False, False]))
+    wp = T.waypoint_matrices(mdp, 0.5)
+    np.testing.assert_array_equal(wp.V, [[0.25, 0.5], [0.5, 0.25]])
+    np.testing.assert_array_equal(wp.R, [[2.0, 1.0], [2.0, 2.5]])
+
+
+# ---- 1. deterministic MDPs: the planner is optimal (Sec. 3.3) --------------------------
+
+@solvers
+@settings(max_examples=100, **SETTINGS)
+@given(seed=seeds, S=n_states, A=n_actions, gamma=gammas, n_terminal=n_terminals)
+def test_deterministic_all_waypoints_gives_optimal_value(solver, seed, S, A, gamma, n_terminal):
+    """Deterministic, distinct next states per action, optimal goal policies, W = S:
+    solve(R, V) = V* (every optimal trajectory is a plan of one-step segments, and no plan
+    can beat V*)."""
+    mdp = T.random_deterministic_mdp(seed, S, min(A, S), n_terminal)
+    v_star = T.optimal_value(mdp, gamma)
+    wp = T.waypoint_matrices(mdp, gamma)
+    with strict(solver):  # Eq. 3 must converge
+        v = solve(wp.R, wp.V, solver=solver, tol=TOL)
+        v_default = solve(wp.R, wp.V, solver=solver)  # default tol = 1e-6
+    np.testing.assert_allclose(v, v_star, rtol=1e-6, atol=1e-8)
+    # at the default tolerance: |v - v*| <= gamma / (1 - gamma) * tol
+    assert np.max(np.abs(v_default - v_star)) <= gamma / (1 - gamma) * 1e-6 + 1e-9
+
+
+@solvers
+@settings(max_examples=60, **SETTINGS)
+@given(seed=seeds, S=n_states, A=n_actions, gamma=gammas, n_terminal=n_terminals,
+       start=st.integers(0, 6))
+def test_deterministic_optimal_trajectory_waypoints_suffice(
+        solver, seed, S, A, gamma, n_terminal, start):
+    """"With appropriate waypoint sets W": W = the states of the optimal trajectory from
+    s_0 (closed under the optimal successor) already gives v = V* on W."""
+    mdp = T.random_deterministic_mdp(seed, S, min(A, S), n_terminal)
+    pi = T.optimal_policy(mdp, gamma)
+    nxt = np.argmax(mdp.P[np.arange(S), pi], axis=1)
+    orbit, s = [], start % S
+    while s not in orbit:
+        orbit.append(s)
+        s = int(nxt[s])
+    W = np.array(sorted(orbit))
+    wp = T.waypoint_matrices(mdp, gamma, W)
+    with strict(solver):
+        v = solve(wp.R, wp.V, solver=solver, tol=TOL)
+    np.testing.assert_allclose(v, T.optimal_value(mdp, gamma)[W], rtol=1e-6, atol=1e-8)
+
+
+# ---- 2. Lemma 1 (Appendix B) -------------------------------------------------------------
+
+@settings(max_examples=60, **SETTINGS)
+@given(seed=seeds, mc_seed=seeds, S=n_states, A=n_actions, gamma=gammas,
+       n_terminal=n_terminals, L=st.integers(1, 4), random_policies=st.booleans())
+def test_lemma1_finite_plans(seed, mc_seed, S, A, gamma, n_terminal, L, random_policies):
+    """For a finite plan (s_0, ..., s_L) executed with goal policies in a stochastic MDP
+    with terminal states: the exact return of the execution (augmented chain over
+    (state, stage)) equals the Eq. 1 recursion R(p) = R_{s_1}(s_0) + V_{s_1}(s_0) R(p')
+    on the tabular R_g, V_g, and a Monte-Carlo estimate agrees within 5 standard errors.
+    Lemma 1 holds for any goal policies, so random ones are used half of the time."""
+    rng = np.random.default_rng(seed)
+    mdp = T.random_stochastic_mdp(rng, S, A, n_terminal)
+    pols = rng.integers(0, A, size=(S, S)) if random_policies else None
+    wp = T.waypoint_matrices(mdp, gamma, policies=pols)
+    live = np.flatnonzero(~mdp.terminal)
+    plan = [int(rng.choice(live))] + [int(x) for x in rng.integers(0, S, size=L)]
+    exact = T.finite_plan_return(mdp, wp.policies, plan, gamma)
+    lemma = T.finite_plan_return_lemma1(wp.R, wp.V, plan)
+    assert exact == pytest.approx(lemma, rel=1e-9, abs=1e-12)
+    G = T.simulate_plan(mdp, wp.policies, plan, gamma, 2000, mc_seed)
+    se = G.std(ddof=1) / np.sqrt(len(G))
+    assert abs(G.mean() - exact) <= 5 * se + 1e-9
+
+
+@settings(max_examples=60, **SETTINGS)
+@given(seed=seeds, S=n_states, A=n_actions, gamma=gammas, n_terminal=n_terminals)
+def test_lemma1_stationary_infinite_plans(seed, S, A, gamma, n_terminal):
+    """Eq. 1 for infinite stationary plans (after w_k go to w_{choice[k]}): the primitive
+    augmented chain gives the solution x of x[i] = R[i, c_i] + V[i, c_i] x[c_i]."""
+    rng = np.random.default_rng(seed)
+    mdp = T.random_stochastic_mdp(rng, S, A, n_terminal)
+    W = sub_waypoints(rng, S)
+    wp = T.waypoint_matrices(mdp, gamma, W)
+    choice = rng.integers(0, len(W), size=len(W))
+    x = T.plan_execution_value(mdp, wp.policies, choice, gamma, W)
+    rows = np.arange(len(W))
+    M = np.eye(len(W))
+    M[rows, choice] -= wp.V[rows, choice]
+    np.testing.assert_allclose(x, np.linalg.solve(M, wp.R[rows, choice]), rtol=1e-9, atol=1e-12)
+
+
+# ---- 3. stochastic MDPs: the value is achieved by executing the plan, and <= V* ---------
+
+@solvers
+@settings(max_examples=100, **SETTINGS)
+@given(seed=seeds, S=n_states, A=n_actions, gamma=gammas, n_terminal=n_terminals,
+       all_waypoints=st.booleans())
+def test_stochastic_value_is_achieved_by_own_plan(solver, seed, S, A, gamma, n_terminal,
+                                                  all_waypoints):
+    """In a stochastic MDP, solve's v equals the exact primitive-level value of executing
+    its own greedy plan (choice = argmax_j R + V v), equals the best value over all
+    stationary plans (brute force when |W| <= 4), and never exceeds V*."""
+    rng = np.random.default_rng(seed)
+    mdp = T.random_stochastic_mdp(rng, S, A, n_terminal)
+    W = np.arange(S) if all_waypoints else sub_waypoints(rng, S)
+    wp = T.waypoint_matrices(mdp, gamma, W)
+    with strict(solver):
+        v = solve(wp.R, wp.V, solver=solver, tol=TOL)
+    atol = 1e-7 * (1 + np.max(np.abs(v)))
+    choice = np.argmax(wp.R + wp.V * v[None, :], axis=1)
+    x = T.plan_execution_value(mdp, wp.policies, choice, gamma, W)
+    np.testing.assert_allclose(v, x, rtol=0, atol=atol)
+    assert np.all(v <= T.optimal_value(mdp, gamma)[W] + atol)
+    if len(W) <= 4:
+        best = np.max([T.plan_execution_value(mdp, wp.policies, np.array(c), gamma, W)
+                       for c in itertools.product(range(len(W)), repeat=len(W))], axis=0)
+        np.testing.assert_allclose(v, best, rtol=0, atol=atol)
+
+
+# ---- 4. Eq. 7 (Sec. 3.4) ------------------------------------------------------------------
+
+def _check_eq7_against_eq3(solver, R, V, u_R, u_V, rho, up_R, up_V, tol=TOL):
+    """Shared assertions for non-negative R (Eq. 7 vs Eq. 3, see the callers)."""
+    with strict(solver):
+        v3 = solve(R, V, solver=solver, tol=tol)
+    gmax = float(np.max(V))
+    slack = gmax / (1 - gmax) * tol + 1e-9 * (1 + np.max(np.abs(v3)))
+    with strict(solver):
+        # targets equal to the online values: Eq. 7 is Eq. 3
+        v_eq = solve(R, V, R, V, solver=solver, tol=tol)
+        # targets above the online values: the min picks the online ones, Eq. 7 is Eq. 3
+        v_up = solve(R, V, R + up_R, V + (0.999 - V) * up_V, solver=solver, tol=tol)
+    np.testing.assert_allclose(v_eq, v3, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(v_up, v3, rtol=0, atol=1e-12)
+    # targets below: R' = R * u_R, V' = V * u_V  ->  v7 <= v3, never larger
+    v7 = solve_quiet(R, V, R * u_R, V * u_V, solver=solver, tol=tol, max_iters=2000)
+    assert np.all(v7 >= -1e-12)
+    assert np.all(v7 <= v3 + slack), (v7, v3)
+    # R' <= rho R, V' <= V: v7 <= rho * v3 (Eq. 7 with shrunk rewards is at most the
+    # Eq. 3 value of the problem (rho R, V), which is rho v3)
+    v7 = solve_quiet(R, V, rho * u_R * R, V * u_V, solver=solver, tol=tol, max_iters=2000)
+    assert np.all(v7 <= rho * (v3 + slack) + 1e-12), (v7, rho * v3)
+
+
+@solvers
+@settings(max_examples=60, **SETTINGS)
+@given(seed=seeds, S=n_states, A=n_actions, gamma=gammas, n_terminal=n_terminals,
+       rho=st.floats(0.0, 0.9))
+def test_eq7_tabular(solver, seed, S, A, gamma, n_terminal, rho):
+    """Eq. 7 on tabular R, V with non-negative rewards: equal targets give Eq. 3, larger
+    targets give Eq. 3, elementwise smaller targets never give a larger value, and
+    targets R' <= rho R give at most rho times the Eq. 3 value."""
+    rng = np.random.default_rng(seed)
+    mdp = T.random_stochastic_mdp(rng, S, A, n_terminal, reward_range=(0.0, 1.0))
+    wp = T.waypoint_matrices(mdp, gamma)
+    shape = wp.R.shape
+    u_R = np.where(rng.random(shape) < 0.3, 1.0, rng.random(shape))
+    u_V = np.where(rng.random(shape) < 0.3, 1.0, rng.random(shape))
+    _check_eq7_against_eq3(solver, wp.R, wp.V, u_R, u_V, rho,
+                           rng.random(shape), rng.random(shape))
+
+
+@st.composite
+def square_matrices(draw, r_lo=-10.0, r_hi=10.0, v_hi=0.95, n_max=7):
+    n = draw(st.integers(1, n_max))
+    R = draw(hnp.arrays(np.float64, (n, n), elements=st.floats(r_lo, r_hi)))
+    V = draw(hnp.arrays(np.float64, (n, n), elements=st.floats(0.0, v_hi)))
+    return R, V
+
+
+unit = st.floats(0.0, 1.0)
+
+
+@solvers
+@settings(max_examples=100, **SETTINGS)
+@given(RV=square_matrices(r_lo=0.0), data=st.data(), rho=st.floats(0.0, 0.9))
+def test_eq7_random_matrices(solver, RV, data, rho):
+    """The Eq. 7 properties of test_eq7_tabular on arbitrary R >= 0, V in [0, 0.95]."""
+    R, V = RV
+    draw = lambda: data.draw(hnp.arrays(np.float64, R.shape, elements=unit))  # noqa: E731
+    _check_eq7_against_eq3(solver, R, V, draw(), draw(), rho, draw(), draw())
+
+
+def eq7_reference(R, V, Rt, Vt, n_iters):
+    """Algorithm 2's pre-plan, written out: v = 0; n_iters times, for each i,
+    j* = argmax_j R[i, j] + V[i, j] v[j] (first maximum),
+    v_new[i] = min(R, Rt)[i, j*] + min(V, Vt)[i, j*] v[j*]; then v = v_new."""
+    n = len(R)
+    v = [0.0] * n
+    for _ in range(n_iters):
+        new = []
+        for i in range(n):
+            scores = [R[i, j] + V[i, j] * v[j] for j in range(n)]
+            j = scores.index(max(scores))
+            new.append(min(R[i, j], Rt[i, j]) + min(V[i, j], Vt[i, j]) * v[j])
+        v = new
+    return np.array(v)
+
+
+@settings(max_examples=100, **SETTINGS)
+@given(RV=square_matrices(), data=st.data(), n_iters=st.sampled_from([1, 2, 3, 7, 40]))
+def test_eq7_iterates_follow_algorithm2(RV, data, n_iters):
+    """The paper's iteration (solver="iterate" where there is a choice), started from
+    v = 0 and run for exactly n_iters sweeps (tol = 0), is Algorithm 2's Eq. 7 update,
+    with arbitrary targets: selection with the online R, V, evaluation with the min."""
+    R, V = RV
+    Rt = data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-10.0, 10.0)))
+    Vt = data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(0.0, 0.95)))
+    solver = None if SOLVERS == [None] else "iterate"
+    v = solve_quiet(R, V, Rt, Vt, solver=solver, tol=0.0, max_iters=n_iters)
+    # tol = 0 may stop early only at an exact fixed point, where further sweeps change nothing
+    np.testing.assert_allclose(v, eq7_reference(R, V, Rt, Vt, n_iters), rtol=1e-12, atol=1e-12)
+
+
+# ---- 5. input validation and the fixed point ---------------------------------------------
+
+_R = np.array([[0.0, 1.0], [2.0, -1.0]])
+_V = np.array([[0.5, 0.2], [0.1, 0.9]])
+_bad = {
+    "R 1-D": lambda: solve(np.zeros(2), _V),
+    "R non-square": lambda: solve(np.zeros((2, 3)), np.zeros((2, 3))),
+    "R 3-D": lambda: solve(np.zeros((2, 2, 2)), _V),
+    "V shape != R shape": lambda: solve(_R, np.zeros((3, 3))),
+    "V non-square": lambda: solve(_R, np.zeros((2, 3))),
+    "V (1, 1) broadcastable": lambda: solve(_R, np.full((1, 1), 0.5)),
+    "V (2,) broadcastable": lambda: solve(_R, np.full(2, 0.5)),
+    "R_target (1, 1) broadcastable": lambda: solve(_R, _V, np.zeros((1, 1)), _V),
+    "V_target (1, 1) broadcastable": lambda: solve(_R, _V, _R, np.full((1, 1), 0.5)),
+    "R NaN": lambda: solve(np.where(np.eye(2) > 0, np.nan, _R), _V),
+    "R inf": lambda: solve(np.where(np.eye(2) > 0, np.inf, _R), _V),
+    "R -inf": lambda: solve(np.where(np.eye(2) > 0, -np.inf, _R), _V),
+    "V NaN": lambda: solve(_R, np.where(np.eye(2) > 0, np.nan, _V)),
+    "V inf": lambda: solve(_R, np.where(np.eye(2) > 0, np.inf, _V)),
+    "V = 1": lambda: solve(_R, np.where(np.eye(2) > 0, 1.0, _V)),
+    "V > 1": lambda: solve(_R, _V + 1.0),
+    "V negative": lambda: solve(_R, np.where(np.eye(2) > 0, -1e-9, _V)),
+    "only R_target": lambda: solve(_R, _V, R_target=_R),
+    "only V_target": lambda: solve(_R, _V, V_target=_V),
+    "R_target wrong shape": lambda: solve(_R, _V, np.zeros((3, 3)), np.zeros((3, 3))),
+    "V_target wrong shape": lambda: solve(_R, _V, _R, np.zeros((2, 3))),
+    "R_target NaN": lambda: solve(_R, _V, np.full((2, 2), np.nan), _V),
+    "V_target NaN": lambda: solve(_R, _V, _R, np.full((2, 2), np.nan)),
+    "V_target inf": lambda: solve(_R, _V, _R, np.full((2, 2), np.inf)),
+    "V_target = 1": lambda: solve(_R, _V, _R, np.where(np.eye(2) > 0, 1.0, _V)),
+    "V_target negative": lambda: solve(_R, _V, _R, _V - 0.6),
+}
+
+
+@pytest.mark.parametrize("case", sorted(_bad))
+def test_invalid_input_raises(case):
+    with pytest.raises(ValueError):
+        _bad[case]()
+
+
+@pytest.mark.parametrize("V", [np.zeros((2, 2)), np.full((2, 2), 0.999), _V])
+def test_valid_edge_inputs_accepted(V):
+    """V = 0 and V just below 1 are valid, negative R is valid; nested lists work."""
+    for solver in SOLVERS:
+        v = solve(_R.tolist(), V.tolist(), solver=solver, tol=1e-9, max_iters=100_000)
+        assert v.shape == (2,) and np.all(np.isfinite(v))
+        assert np.max(np.abs(v - bellman(_R, V, v))) <= 1e-8
+
+
+def test_non_convergence_warns():
+    """One sweep cannot converge here (v_1 = max_j R = (1, 2), v_2 != v_1): warn."""
+    with pytest.warns(RuntimeWarning):
+        v = solve(_R, _V, tol=1e-12, max_iters=1)
+    np.testing.assert_allclose(v, [1.0, 2.0])  # exactly one sweep from v = 0
+
+
+@solvers
+@settings(max_examples=150, **SETTINGS)
+@given(RV=square_matrices(), tol=st.sampled_from([1e-6, 1e-9]))
+def test_random_matrix_fixed_point(solver, RV, tol):
+    """On arbitrary R, V in [0, 0.95]: Eq. 3 converges (no warning), the result is a fixed
+    point up to the stopping rule, |v - T v| <= max(V) tol (T is a max(V)-contraction and
+    the last sweep changed nothing by more than tol), and it is within
+    max(V) / (1 - max(V)) tol of the exact solution of Eq. 2 (policy iteration)."""
+    R, V = RV
+    with strict(solver):
+        v = solve(R, V, solver=solver, tol=tol)
+    g = float(np.max(V))
+    eps = 1e-12 * (1 + np.max(np.abs(R)) / (1 - g))
+    assert v.shape == (len(R),)
+    assert np.max(np.abs(v - bellman(R, V, v))) <= g * tol + eps
+    v_exact, _ = T.exact_waypoint_value(R, V)
+    assert np.max(np.abs(v - v_exact)) <= g / (1 - g) * tol + eps
+
+
+@solvers
+@settings(max_examples=50, **SETTINGS)
+@given(RV=square_matrices())
+def test_default_tolerance_fixed_point(solver, RV):
+    """The default tol = 1e-6 is honoured: |v - T v| <= 1e-6."""
+    R, V = RV
+    with strict(solver):
+        v = solve(R, V, solver=solver)
+    assert np.max(np.abs(v - bellman(R, V, v))) <= 1e-6 + 1e-10
+
+
+@solvers
+@pytest.mark.parametrize("n", [63, 64, 65, 129, 200])
+def test_large_matrices(solver, n):
+    """Larger N (implementations may process rows in blocks): Eq. 3 agrees with the exact
+    solution of Eq. 2, and the paper's Eq. 7 iteration with a dense reference sweep."""
+    rng = np.random.default_rng(n)
+    R = rng.normal(size=(n, n))
+    V = rng.uniform(0.0, 0.9, size=(n, n)) * (rng.random((n, n)) < 0.3)
+    with strict(solver):
+        v = solve(R, V, solver=solver, tol=1e-10)
+    v_exact, _ = T.exact_waypoint_value(R, V)
+    np.testing.assert_allclose(v, v_exact, rtol=0, atol=1e-8)
+    assert np.max(np.abs(v - bellman(R, V, v))) <= 1e-9
+    if solver in (None, "iterate"):
+        Rt, Vt = R - rng.uniform(0, 0.5, (n, n)), V * rng.uniform(0.5, 1.0, (n, n))
+        rows, u = np.arange(n), np.zeros(n)
+        for _ in range(25):
+            best = np.argmax(R + V * u[None, :], axis=1)
+            u = np.minimum(R, Rt)[rows, best] + np.minimum(V, Vt)[rows, best] * u[best]
+        v7 = solve_quiet(R, V, Rt, Vt, solver=solver, tol=0.0, max_iters=25)
+        np.testing.assert_allclose(v7, u, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.skipif("policy" not in SOLVERS, reason="no policy solver")
+def test_policy_solver_exact_tie_is_not_reported_as_nonconvergence():
+    """Row 0 has two plans worth exactly 1: go to w_1 (R = 1, V = 0) or loop on w_0
+    (R = 0.3, V = 0.7: 0.3 / (1 - 0.7) = 1). Policy iteration has converged as soon as the
+    values are exact; a tie must not be reported as a cycle. (Regression: an earlier
+    planner.py re-selected with a bare argmax, round-off split the tie into a 2-cycle of
+    selections and it warned "did not converge".)"""
+    R = np.array([[0.3, 1.0], [0.0, 0.0]])
+    V = np.array([[0.7, 0.0], [0.0, 0.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        v, info = solve(R, V, solver="policy", return_info=True)
+    np.testing.assert_allclose(v, [1.0, 0.0], rtol=0, atol=1e-12)
+    assert info["converged"]
+
+
+def test_solve_does_not_modify_inputs():
+    """solve must not write into R, V, R_target, V_target (the planner reuses them)."""
+    R, V, Rt, Vt = _R.copy(), _V.copy(), _R - 1, _V * 0.5
+    for solver in SOLVERS:
+        solve_quiet(R, V, Rt, Vt, solver=solver)
+        solve(R, V, solver=solver)
+    for a, b in ((R, _R), (V, _V), (Rt, _R - 1), (Vt, _V * 0.5)):
+        np.testing.assert_array_equal(a, b)
+
+
+# ---- 6. a hand-built example ----------------------------------------------------------
+
+# Three states A = 0, B = 1, C = 2 (terminal), gamma = 1/2, deterministic:
+#   A --a0, r=1--> C      A --a1, r=0--> B
+#   B --b0, r=4--> C      B --b1, r=0--> A
+# (from each live state the two actions lead to distinct states).
+# Optimal goal policies and their (R, V), row = start, column = goal:
+#   A->A: A->B->A, two steps: V = 1/4, R = 0;   A->B: V = 1/2, R = 0;   A->C: V = 1/2, R = 1
+#   B->A: V = 1/2, R = 0;   B->B: B->A->B: V = 1/4, R = 0;             B->C: V = 1/2, R = 4
+#   C is terminal: its row is 0.
+# Eq. 2: v(C) = 0; v(B) = max(0 + v(A)/2, v(B)/4, 4 + 0) = 4 (as long as v(A) <= 8);
+#        v(A) = max(0 + v(A)/4, 0 + v(B)/2, 1 + 0) = max(., 2, 1) = 2.
+# So v = (2, 4, 0): the best plan from A detours through the rewarding waypoint B (worth
+# 0 + 1/2 * 4 = 2) instead of taking the direct reward 1 to C. This equals V* = (2, 4, 0).
+# A solve that forgets V gives max_j R = (1, 4, 0) (as does stopping after one sweep);
+# one that takes min instead of max gives (0, 0, 0).
+HAND_R = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 4.0], [0.0, 0.0, 0.0]])
+HAND_V = np.array([[0.25, 0.5, 0.5], [0.5, 0.25, 0.5], [0.0, 0.0, 0.0]])
+
+
+def hand_mdp():
+    P = np.zeros((3, 2, 3))
+    P[0, 0, 2] = P[0, 1, 1] = P[1, 0, 2] = P[1, 1, 0] = 1.0
+    P[2, :, 2] = 1.0
+    r = np.array([[1.0, 0.0], [4.0, 0.0], [0.0, 0.0]])
+    return T.MDP(P, r, np.array([False, False, True]))
+
+
+def test_hand_example_toolkit_matches_hand_computation():
+    mdp = hand_mdp()
+    wp = T.waypoint_matrices(mdp, 0.5)
+    np.testing.assert_array_equal(wp.R, HAND_R)
+    np.testing.assert_array_equal(wp.V, HAND_V)
+    np.testing.assert_allclose(T.optimal_value(mdp, 0.5), [2.0, 4.0, 0.0], rtol=0, atol=1e-12)
+
+
+@solvers
+def test_hand_example_eq3(solver):
+    v = solve(HAND_R, HAND_V, solver=solver, tol=1e-12)
+    np.testing.assert_allclose(v, [2.0, 4.0, 0.0], rtol=0, atol=1e-12)
+    # the plan A -> B -> C executed in the MDP is worth exactly 2 as well
+    choice = np.argmax(HAND_R + HAND_V * v, axis=1)
+    assert list(choice[:2]) == [1, 2]
+    x = T.plan_execution_value(hand_mdp(), T.waypoint_matrices(hand_mdp(), 0.5).policies,
+                               choice, 0.5)
+    np.testing.assert_allclose(x, [2.0, 4.0, 0.0], rtol=0, atol=1e-12)
+
+
+# Eq. 7 on the same example with the target R'[B, C] = 1/4 (all other targets = online):
+# from B the online scores are (v(A)/2, v(B)/4, 4): C is selected, and evaluated with the
+# min: v(B) = min(4, 1/4) + 1/2 * 0 = 1/4. From A the online scores are
+# (v(A)/4, 0 + v(B)/2 = 1/8, 1): C is selected, v(A) = 1. Fixed point v = (1, 1/4, 0):
+# from v = 0, sweep 1 gives (1, 1/4, 0), sweep 2 the same.
+# A (wrong) "max over the min-ed values" would give v(B) = max(1/4, v(A)/2) = 1/2, and
+# ignoring the targets gives Eq. 3's (2, 4, 0).
+#
+# solver="policy" documents a different rule: solve Eq. 3 on the online (R, V) (selection
+# A -> B, B -> C, see above), then evaluate that selection once with the min:
+# v(B) = 1/4 + 1/2 * 0 = 1/4, v(A) = 0 + 1/2 * 1/4 = 1/8. So v = (1/8, 1/4, 0): not the
+# fixed point of Eq. 7.
+HAND_EQ7 = {None: [1.0, 0.25, 0.0], "iterate": [1.0, 0.25, 0.0], "policy": [0.125, 0.25, 0.0]}
+
+
+@solvers
+def test_hand_example_eq7(solver):
+    Rt = HAND_R.copy()
+    Rt[1, 2] = 0.25
+    v = solve(HAND_R, HAND_V, Rt, HAND_V, solver=solver, tol=1e-12)
+    np.testing.assert_allclose(v, HAND_EQ7[solver], rtol=0, atol=1e-12)
+    # and with V'[A, B] = 0 the Eq. 7 fixed point does not change (B is never selected from
+    # A there), while the policy rule's A -> B segment is now worth 0
+    Vt = HAND_V.copy()
+    Vt[0, 1] = 0.0
+    expected = [0.0, 0.25, 0.0] if solver == "policy" else [1.0, 0.25, 0.0]
+    np.testing.assert_allclose(solve(HAND_R, HAND_V, Rt, Vt, solver=solver, tol=1e-12),
+                               expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.skipif("policy" not in SOLVERS, reason="no policy solver")
+@settings(max_examples=100, **SETTINGS)
+@given(seed=seeds, n=st.integers(1, 7))
+def test_policy_solver_targets_evaluate_the_eq3_selection(seed, n):
+    """solver="policy" with targets (its docstring): the selection c that solves Eq. 3 on
+    the online (R, V), evaluated exactly with min(R, R'), min(V, V'):
+    v = R~[i, c_i] + V~[i, c_i] v[c_i]. Continuous random matrices (no ties)."""
+    rng = np.random.default_rng(seed)
+    R, V = rng.normal(size=(n, n)), rng.uniform(0, 0.95, (n, n))
+    Rt, Vt = R + rng.normal(0, 0.5, (n, n)), np.clip(V + rng.normal(0, 0.1, (n, n)), 0, 0.95)
+    with strict("policy"):
+        v = solve(R, V, Rt, Vt, solver="policy")
+    _, c = T.exact_waypoint_value(R, V)
+    rows = np.arange(n)
+    M = np.eye(n)
+    M[rows, c] -= np.minimum(V, Vt)[rows, c]
+    np.testing.assert_allclose(v, np.linalg.solve(M, np.minimum(R, Rt)[rows, c]),
+                               rtol=1e-9, atol=1e-12)
+
+
+# ---- beyond the paper: R_g bounds from the reward range, trusted edges -----------------
+
+@settings(max_examples=40, **SETTINGS)
+@given(seed=seeds, S=n_states, A=n_actions, gamma=gammas, n_terminal=n_terminals,
+       lo=st.floats(-2.0, 1.0), width=st.floats(0.0, 3.0), random_policies=st.booleans())
+def test_reward_bounds_hold_for_tabular_goal_values(seed, S, A, gamma, n_terminal, lo, width,
+                                                    random_policies):
+    """planner.reward_bounds(V, r_lo, r_hi, gamma) brackets the exact R_g(s) of every
+    (s, g) with s non-terminal (its derivation assumes the segment lasts >= 1 step),
+    for rewards in [r_lo, r_hi] and any goal policies."""
+    rng = np.random.default_rng(seed)
+    hi = lo + width
+    mdp = T.random_stochastic_mdp(rng, S, A, n_terminal, reward_range=(lo, hi))
+    pols = rng.integers(0, A, size=(S, S)) if random_policies else None
+    wp = T.waypoint_matrices(mdp, gamma, policies=pols)
+    live = ~mdp.terminal
+    lower, upper = planner.reward_bounds(wp.V[live], lo, hi, gamma)
+    scale = 1e-9 * (1 + max(abs(lo), abs(hi)) / (1 - gamma))
+    assert np.all(wp.R[live] <= upper + scale)
+    assert np.all(wp.R[live] >= lower - scale)
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(RV=square_matrices(), data=st.data())
+def test_trusted_edges(RV, data):
+    """edges restricts the max: all-True edges change nothing; the value equals Eq. 3 on
+    the trusted pairs alone (untrusted pairs given R = -big, V = 0, which never win
+    while a row has a trusted pair); a row with no trusted pair keeps all of its pairs."""
+    R, V = RV
+    n = len(R)
+    edges = np.array(data.draw(hnp.arrays(bool, (n, n))))
+    edges[0] = False  # row 0 has no trusted pair: it keeps all of them
+    base = solve(R, V, tol=1e-12, max_iters=100_000)
+    np.testing.assert_allclose(solve(R, V, edges=np.ones((n, n), bool), tol=1e-12,
+                                     max_iters=100_000), base, rtol=0, atol=1e-12)
+    kept = edges | ~edges.any(axis=1, keepdims=True)
+    v = solve(R, V, edges=edges, tol=1e-12, max_iters=100_000)
+    big = 1e6 * (1 + np.abs(R).max())
+    expected = solve(np.where(kept, R, -big), np.where(kept, V, 0.0), tol=1e-12,
+                     max_iters=100_000)
+    np.testing.assert_allclose(v, expected, rtol=1e-9, atol=1e-9)
+    assert np.all(v <= base + 1e-9)

@@ -1,0 +1,104 @@
+"""Smoke test of run.py: a --quick run writes every promised file with the right content,
+saved agents plan again without retraining, a seed is deterministic, and bad input gets
+a one-line error with exit code 2."""
+import csv
+import json
+import os
+import subprocess
+import sys
+from dataclasses import asdict, replace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import run
+from gcplan import Agent, Config
+from planner import Planner, plan_episode
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "run.py"), *args],
+                          capture_output=True, text=True, cwd=ROOT, timeout=300)
+
+
+def quick_settings():
+    """The settings of `python run.py cartpole --quick`."""
+    return {**run.PRESETS["cartpole"], **run.QUICK}
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick")
+    proc = _run("cartpole", "--quick", "--bias", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    return out, proc
+
+
+def test_quick_run_writes_metrics_config_figures_summary(quick_run):
+    out, proc = quick_run
+    s = quick_settings()
+    with open(out / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert rows and set(rows[0]) == {"seed", "method", "step", "metric", "value"}
+    seen = {(int(r["seed"]), r["method"], int(r["step"]), r["metric"]) for r in rows}
+    steps = range(s["eval_every"], s["steps"] + 1, s["eval_every"])
+    for seed in range(s["seeds"]):
+        for step in steps:
+            assert (seed, "dqn", step, "external_return") in seen
+            for method in ("planner", "planner_noclip"):
+                for metric in run.METRICS:
+                    assert (seed, method, step, metric) in seen
+    for r in rows:
+        assert np.isfinite(float(r["value"]))
+        if r["metric"] == "external_return":  # CartPole: +1 per step, at most 500
+            assert 1 <= float(r["value"]) <= 500
+        if r["metric"] in ("gc_return", "gc_value_true"):
+            assert 0 <= float(r["value"]) < 1
+    config = json.loads((out / "config.json").read_text())
+    assert config["seeds"] == list(range(s["seeds"]))
+    assert config["settings"]["steps"] == s["steps"] and config["settings"]["bias"] is True
+    assert {"python", "numpy", "gymnasium"} <= set(config["versions"])
+    assert config["interrupted"] is False and config["wall_seconds"] > 0
+    for name in ("gc_return.png", "external_return.png", "bias_gc.png", "bias_external.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = (out / "summary.md").read_text()
+    for method in ("planner", "dqn", "planner_noclip"):
+        assert f"| {method} | external_return | {s['steps']} |" in summary
+    assert "| dqn | external_return" in proc.stdout
+
+
+
+def test_saved_agent_plans_again_without_retraining(quick_run):
+    out, _ = quick_run
+    agent, arrays = Agent.load(out / "seed0_planner.npz", Config())
+    assert agent.cfg.hidden == tuple(run.QUICK["hidden"])
+    planner = Planner(agent, arrays["waypoints"], reward_range=(1.0, 1.0))
+    assert planner.v.shape == (len(arrays["waypoints"]),)
+    total, discounted, estimate = plan_episode(gym.make("CartPole-v1"), planner, 0, 0.99)
+    assert 1 <= total <= 500 and 0 < discounted <= total and np.isfinite(estimate)
+
+
+def test_run_seed_is_deterministic(tmp_path):
+    s = replace(run.Settings(), **{**quick_settings(), "steps": 200, "eval_every": 100})
+    spec = {"settings": asdict(s), "seed": 3, "out": str(tmp_path)}
+    first, second = run.run_seed(spec), run.run_seed(spec)
+    assert first == second and len(first) > 0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["pendulum"], "unknown environment 'pendulum'; choose from cartpole, mountaincar"),
+    (["cartpole", "--steps", "0"], "--steps must be positive"),
+    (["cartpole", "--seeds", "-1"], "--seeds must be positive"),
+    (["cartpole", "--waypoints", "0"], "--waypoints must be positive"),
+    (["cartpole", "--steps", "100", "--eval-every", "200"], "--eval-every (200) is larger than --steps (100)"),
+    (["cartpole", "--steps", "ten"], "invalid int value"),
+    (["cartpole", "--out", "/proc/not-here"], "is not writable"),
+])
+def test_bad_input_is_a_one_line_error(args, message):
+    proc = _run(*args)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("run.py: error: ") and message in lines[0]
