@@ -45,14 +45,7 @@ class MLP:
 
     def __call__(self, x):
         """Inference: the output for a batch `x` of shape (B, sizes[0])."""
-        h = np.asarray(x, self.dtype)
-        last = len(self.params) - 2
-        for k in range(0, len(self.params), 2):
-            h = h @ self.params[k]
-            h += self.params[k + 1]
-            if k < last:
-                np.maximum(h, 0, out=h)
-        return h
+        return self.forward(x)[0]
 
     def forward(self, x):
         """Output and cache: the cache holds the input of every layer (post-ReLU)."""

@@ -18,6 +18,7 @@ import platform
 import queue
 import sys
 import time
+import warnings
 from concurrent.futures import ProcessPoolExecutor, wait, FIRST_COMPLETED
 from dataclasses import asdict, dataclass, fields, replace
 from multiprocessing import get_context
@@ -116,8 +117,8 @@ def train_method(method, s, seed, delta, out, progress=(0, 1)):
             new = [dict(seed=seed, method=method, step=step, metric=m, value=v)
                    for m, v in metrics.items()]
             if waypoints is not None:
-                agent.save(os.path.join(out, f"seed{seed}_{method}.npz"),
-                           waypoints=waypoints, delta=delta)
+                agent.save(os.path.join(out, f"seed{seed}_{method}.npz"), waypoints=waypoints,
+                           delta=delta, reward_range=buffer.reward_range())
             rows += new
             latest = metrics
             _send("rows", rows=new)
@@ -268,7 +269,7 @@ def parse_settings(argv):
     a = p.parse_args(argv)
     if a.env not in ENVS:
         raise SystemExit(_fail(f"unknown environment {a.env!r}; choose from "
-                               f"{', '.join(ENVS)}"))
+                               f"{', '.join(ENVS)} (or bench, replan)"))
     s = replace(Settings(env=a.env), **{**PRESETS[a.env], **(QUICK if a.quick else {})})
     given = {f.name: getattr(a, f.name) for f in fields(Settings)
              if getattr(a, f.name, None) is not None and f.name != "env"}
@@ -407,8 +408,237 @@ def run_experiment(s, out):
     return 130 if interrupted else 0
 
 
+# ---- python run.py replan RUN: the planner variants on the saved agents ------------------
+
+VARIANTS = {  # gcplan.Config fields of each planner variant
+    "paper (Eq. 7, iterate)": {},
+    "+ bounds": dict(plan_bounds=True),
+    "+ bounds + cutoff k=20": dict(plan_bounds=True, plan_max_segment=20),
+    "+ bounds + policy": dict(plan_bounds=True, plan_solver="policy"),
+    "+ bounds + policy + cutoff k=20": dict(plan_bounds=True, plan_solver="policy",
+                                            plan_max_segment=20),
+}
+
+
+def replan_one(task):
+    """Evaluate one planner variant on one saved agent: mean return, the discounted
+    return and the planner's estimate of it, and the time to pre-plan."""
+    import gymnasium as gym
+    from gcplan import Agent, Config
+    from planner import Planner, plan_episode
+
+    path, env_name, variant, episodes = task
+    agent, arrays = Agent.load(path, Config())
+    agent.cfg = replace(agent.cfg, **VARIANTS[variant])
+    env = gym.make(ENVS[env_name])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
+        t = time.perf_counter()
+        planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]))
+        preplan = time.perf_counter() - t
+    runs = np.array([plan_episode(env, planner, 10_000 + i, agent.cfg.gamma)
+                     for i in range(episodes)])
+    return {"variant": variant, "path": path, "return": runs[:, 0].mean(),
+            "worst": runs[:, 0].min(), "true": runs[:, 1].mean(), "estimate": runs[:, 2].mean(),
+            "converged": planner.info["converged"], "preplan_s": preplan}
+
+
+def replan(run_dir, episodes=20, jobs=0):
+    """python run.py replan RUN: every planner variant on the final planner agents of a
+    finished run (the same agents and waypoints for each variant), as replan.md."""
+    import glob
+    paths = sorted(glob.glob(os.path.join(run_dir, "seed*_planner.npz")))
+    if not paths:
+        raise SystemExit(_fail(f"no seed*_planner.npz in {run_dir!r}: give a run's folder"))
+    env_name = json.load(open(os.path.join(run_dir, "config.json")))["settings"]["env"]
+    tasks = [(p, env_name, v, episodes) for v in VARIANTS for p in paths]
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    with ProcessPoolExecutor(jobs or os.cpu_count(), mp_context=get_context("spawn")) as pool:
+        results = list(pool.map(replan_one, tasks))
+    lines = [f"# {ENVS[env_name]}: planner variants on the agents of {run_dir}",
+             f"({len(paths)} seeds, {episodes} episodes each; mean +- std over seeds)", "",
+             "| variant | return | worst episode | discounted return | estimate V(s0) | "
+             "converged | pre-plan s |", "|---|---|---|---|---|---|---|"]
+    for v in VARIANTS:
+        rs = [r for r in results if r["variant"] == v]
+        col = lambda k: np.array([r[k] for r in rs], float)
+        lines.append(f"| {v} | {col('return').mean():.1f} +- {col('return').std():.1f} | "
+                     f"{col('worst').mean():.0f} | {col('true').mean():.1f} +- {col('true').std():.1f} | "
+                     f"{col('estimate').mean():.1f} +- {col('estimate').std():.1f} | "
+                     f"{int(col('converged').sum())}/{len(rs)} | {col('preplan_s').mean():.1f} |")
+    text = "\n".join(lines) + "\n"
+    with open(os.path.join(run_dir, "replan.md"), "w") as f:
+        f.write(text)
+    print(text)
+    return 0
+
+
+# ---- python run.py bench: the two hot paths and the training loop -----------------------
+
+def _timed(fn, repeats):
+    """(median, min, max) seconds of `repeats` calls after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)), min(times), max(times)
+
+
+def _bench_agent(seed=0):
+    import gymnasium as gym
+    from gcplan import Agent, Config, goal_scale
+    from replay import ReplayBuffer
+
+    env = gym.make("CartPole-v1")
+    rng = np.random.default_rng(seed)
+    agent = Agent(4, 2, Config(), rng)
+    return env, agent, ReplayBuffer(100_000, 4), goal_scale(env, rng), rng
+
+
+def _train_steps(env, agent, buffer, delta, rng, steps):
+    from gcplan import goal_episode
+    done = 0
+    while done < steps:
+        done += goal_episode(env, agent, buffer, delta, rng, max_steps=steps - done)[0]
+
+
+def bench_training(quick, agent_path=None):
+    """Updates/s of Agent.update and steps/s of the whole loop of Algorithm 1 (CartPole,
+    the paper's network), in this process's BLAS threads."""
+    env, agent, buffer, delta, rng = _bench_agent()
+    steps = 400 if quick else 3000
+    _train_steps(env, agent, buffer, delta, rng, steps)  # fills the buffer, trains a little
+    batches = [buffer.sample(agent.cfg.batch_size, rng) for _ in range(steps)]
+    upd = _timed(lambda: [agent.update(b) for b in batches], 2 if quick else 5)
+    loop = _timed(lambda: _train_steps(env, agent, buffer, delta, rng, steps), 2 if quick else 3)
+    if agent_path:
+        agent.save(agent_path, waypoints=buffer.sample_states(2000, rng))
+    return {"updates_per_s": steps / upd[0], "updates_per_s_min": steps / upd[2],
+            "updates_per_s_max": steps / upd[1], "steps_per_s": steps / loop[0],
+            "steps_per_s_min": steps / loop[2], "steps_per_s_max": steps / loop[1]}
+
+
+def bench_parallel(quick):
+    """Steps/s of one training process, for the seeds-in-parallel measurement."""
+    env, agent, buffer, delta, rng = _bench_agent()
+    steps = 300 if quick else 2000
+    t = time.perf_counter()
+    _train_steps(env, agent, buffer, delta, rng, steps)
+    return steps / (time.perf_counter() - t)
+
+
+def bench_planning(quick, agent_path):
+    """Pre-plan (pairwise evaluation of the four networks), the DP and acting, against the
+    sgemm rate of the network's widest layer measured here, in this process's threads."""
+    import tracemalloc
+    from gcplan import Agent, Config
+    from planner import Planner, pair_values, solve
+
+    agent, arrays = Agent.load(agent_path, Config())
+    states = arrays["waypoints"]
+    chunk = 4096
+    a = np.ones((chunk, 400), np.float32)
+    b = np.ones((400, 300), np.float32)
+    gemm = _timed(lambda: a @ b, 5 if quick else 20)
+    out = {"sgemm_gflops": 2 * chunk * 400 * 300 / gemm[0] / 1e9}
+    sizes = agent.Q.online.sizes
+    flop_per_pair = 4 * sum(2 * m * n for m, n in zip(sizes[:-1], sizes[1:]))
+    sizes_n = (250, 500) if quick else (250, 500, 1000, 2000)
+    for n in sizes_n:
+        W = states[:n]
+        med, lo, hi = _timed(lambda: pair_values(agent, W, W), 1 if quick else 3)
+        tracemalloc.start()
+        pv = pair_values(agent, W, W)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        result_mb = sum(x.nbytes for x in pv.values()) / 2**20
+        out.update({f"preplan_s_N{n}": med, f"preplan_s_min_N{n}": lo, f"preplan_s_max_N{n}": hi,
+                    f"preplan_gflops_N{n}": n * n * flop_per_pair / med / 1e9,
+                    f"preplan_peak_mb_N{n}": peak / 2**20 - result_mb})
+    n = sizes_n[-2] if not quick else sizes_n[-1]  # N = 1000 (500 with --quick)
+    pv = pair_values(agent, states[:n], states[:n])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # reported as dp_converged
+        t = time.perf_counter()
+        _, info = solve(pv["R"], pv["V"], pv["R_target"], pv["V_target"], return_info=True)
+        dp = time.perf_counter() - t
+    out.update({f"dp_ms_per_iter_N{n}": 1e3 * dp / info["iterations"],
+                f"dp_iters_N{n}": info["iterations"], f"dp_converged_N{n}": info["converged"]})
+    agent.cfg = replace(agent.cfg, plan_solver="policy")  # any converged plan will do to act
+    planner = Planner(agent, states[:n])
+    act = _timed(lambda: planner.act(states[-1]), 5 if quick else 50)
+    out[f"act_ms_N{n}"] = 1e3 * act[0]
+    return out
+
+
+def _in_process(fn, *args, threads=1, processes=1):
+    """Run fn(*args) in `processes` fresh processes at once, each with `threads` BLAS threads."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    with ProcessPoolExecutor(processes, mp_context=get_context("spawn")) as pool:
+        return [f.result() for f in [pool.submit(fn, *args) for _ in range(processes)]]
+
+
+def bench(quick, out_path="bench.json"):
+    """python run.py bench: print one table and write bench.json (a flat object)."""
+    import tempfile
+    cores = os.cpu_count() or 1
+    with tempfile.TemporaryDirectory() as tmp:
+        agent_path = os.path.join(tmp, "agent.npz")
+        r = _in_process(bench_training, quick, agent_path)[0]
+        r.update(_in_process(bench_planning, quick, agent_path, threads=cores)[0])
+    one = _in_process(bench_parallel, quick)[0]
+    both = _in_process(bench_parallel, quick, processes=2)
+    r.update(parallel_steps_per_s_1=one, parallel_steps_per_s_2=sum(both),
+             parallel_speedup=sum(both) / one, cores=cores, blas=_blas_name(), quick=quick)
+    with open(out_path, "w") as f:
+        json.dump(r, f, indent=2)
+    rows = [("update (batch 32, 400-300, Q and R), 1 thread", f"{r['updates_per_s']:.0f} updates/s",
+             f"[{r['updates_per_s_min']:.0f}, {r['updates_per_s_max']:.0f}]"),
+            ("training loop of Algorithm 1, 1 thread", f"{r['steps_per_s']:.0f} steps/s",
+             f"{r['steps_per_s'] / r['updates_per_s']:.0%} of update rate"),
+            (f"sgemm 4096x400 @ 400x300, {cores} threads", f"{r['sgemm_gflops']:.0f} GFLOP/s", "")]
+    for n in sorted(int(k[len("preplan_s_N"):]) for k in r if k.startswith("preplan_s_N")):
+        rows.append((f"pre-plan N={n}, 4 networks, {cores} threads", f"{r[f'preplan_s_N{n}']:.2f} s",
+                     f"{r[f'preplan_gflops_N{n}']:.0f} GFLOP/s = "
+                     f"{r[f'preplan_gflops_N{n}'] / r['sgemm_gflops']:.0%} of sgemm, "
+                     f"peak +{r[f'preplan_peak_mb_N{n}']:.0f} MB"))
+    n = 500 if quick else 1000
+    rows += [(f"waypoint DP N={n} (Eq. 7, iterate)", f"{r[f'dp_ms_per_iter_N{n}']:.2f} ms/iteration",
+              f"{r[f'dp_iters_N{n}']} iterations, converged {r[f'dp_converged_N{n}']}"),
+             (f"acting N={n} (Algorithm 2 step)", f"{r[f'act_ms_N{n}']:.1f} ms/step", ""),
+             ("two seeds in parallel vs one", f"{r['parallel_speedup']:.2f}x",
+              f"{r['parallel_steps_per_s_2']:.0f} vs {r['parallel_steps_per_s_1']:.0f} steps/s")]
+    print(f"| measurement | value | notes |\n|---|---|---|")
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
+    print(f"\nBLAS: {r['blas']}; median of repeats after a warm-up, [min, max]; written to {out_path}")
+    return 0
+
+
+def _blas_name():
+    try:
+        cfg = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        return f"{cfg.get('name')} {cfg.get('version')}"
+    except Exception:  # the build information is optional in NumPy
+        return "unknown"
+
+
 def main(argv=None):
-    s, out = parse_settings(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["replan"]:
+        if len(argv) != 2:
+            raise SystemExit(_fail("usage: run.py replan RUN_FOLDER"))
+        return replan(argv[1])
+    if argv[:1] == ["bench"]:
+        extra = [x for x in argv[1:] if x != "--quick"]
+        if extra:
+            raise SystemExit(_fail(f"bench takes only --quick, got {' '.join(extra)}"))
+        return bench("--quick" in argv)
+    s, out = parse_settings(argv)
     return run_experiment(s, out)
 
 

@@ -89,7 +89,7 @@ def test_run_seed_is_deterministic(tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["pendulum"], "unknown environment 'pendulum'; choose from cartpole, mountaincar"),
+    (["pendulum"], "unknown environment 'pendulum'; choose from cartpole, mountaincar (or bench, replan)"),
     (["cartpole", "--steps", "0"], "--steps must be positive"),
     (["cartpole", "--seeds", "-1"], "--seeds must be positive"),
     (["cartpole", "--waypoints", "0"], "--waypoints must be positive"),
@@ -102,3 +102,11 @@ def test_bad_input_is_a_one_line_error(args, message):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("run.py: error: ") and message in lines[0]
+
+
+def test_replan_evaluates_every_variant_on_the_saved_agents(quick_run):
+    out, _ = quick_run
+    assert run.replan(str(out), episodes=2, jobs=1) == 0
+    text = (out / "replan.md").read_text()
+    for variant in run.VARIANTS:
+        assert f"| {variant} |" in text
