@@ -10,7 +10,8 @@ clipped Double-DQN target against maximisation bias (Sec. 3.4, Eq. 6).
 The standard-RL baseline of Sec. 4.2 is the same agent with an all-zero goal, the
 external reward and no R-network: it goes through the same `Agent.update`.
 """
-from dataclasses import dataclass, replace
+import json
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -42,7 +43,7 @@ class Config:
 
 # ---- goals (Sec. 4.1) ---------------------------------------------------------------
 
-def goal_scale(env, rng, steps=2000):
+def goal_scale(env, rng, steps):
     """delta_i: the average |s_{t+1,i} - s_{t,i}| under uniformly random actions."""
     s, _ = env.reset(seed=int(rng.integers(2**31)))
     env.action_space.seed(int(rng.integers(2**31)))
@@ -163,18 +164,22 @@ class Agent:
         return losses
 
     def save(self, path, **arrays):
-        """Save Q, Q', R, R' (and any arrays, e.g. waypoints and delta) to one `.npz`."""
+        """Save Q, Q', R, R', the Config and any arrays (waypoints, delta) to one `.npz`."""
         nets = {"Q": self.Q.online, "Q_target": self.Q.target}
         if self.R is not None:
             nets.update(R=self.R.online, R_target=self.R.target)
-        mlp.save(path, **nets, **arrays)
+        mlp.save(path, **nets, **arrays, config=json.dumps(asdict(self.cfg)))
 
     @classmethod
-    def load(cls, path, cfg):
-        """The agent saved by `save` (optimizer state is not kept), and the saved arrays."""
+    def load(cls, path, **overrides):
+        """The agent saved by `save`, with its saved Config (fields in `overrides`
+        replaced, e.g. plan_bounds=True), and the other saved arrays. The optimizer state
+        is not kept: enough to plan, not to resume training."""
         items = mlp.load(path)
         Q = items["Q"]
-        cfg = replace(cfg, hidden=tuple(Q.sizes[1:-1]))
+        saved = json.loads(str(items.pop("config")))
+        cfg = Config(**{**saved, "hidden": tuple(saved["hidden"]), "goal_d": tuple(saved["goal_d"]),
+                        **overrides})
         agent = cls(Q.sizes[0] // 2, Q.sizes[-1], cfg, np.random.default_rng(0), "R" in items)
         for net, name in ((agent.Q, "Q"), (agent.R, "R")):
             if net is not None:
@@ -205,7 +210,7 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True):
         if hit or terminated or truncated or (max_steps is not None and len(actions) >= max_steps):
             break
     store_episode(buffer, states, actions, rewards, terminals, g, cfg.her_k, rng,
-                  lambda s_, g_: reached(s_, g_, delta))
+                  lambda s_, g_: reached(s_, g_, delta), cfg.her_p_keep)
     return len(actions), hit
 
 

@@ -221,6 +221,8 @@ class Planner:
         return None if k_max is None else V >= self.agent.cfg.gamma ** k_max
 
     def _next_waypoint(self, s, targets):
+        """Algorithm 2's s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the trusted
+        waypoints, and the pair values of s against all waypoints."""
         pv = self.pairs(np.atleast_2d(s), targets)
         scores = pv["R"][0] + pv["V"][0] * self.v
         edges = self.trusted(pv["V"][0])
@@ -244,13 +246,13 @@ class Planner:
         return float(pv["R"][0, j] + pv["V"][0, j] * self.v[j])
 
 
-def plan_episode(env, planner, seed, gamma):
+def plan_episode(env, planner, seed):
     """One episode acting with the planner, re-planning at every step (Sec. 4.2).
 
     Returns (undiscounted external return, discounted return sum_t gamma^t r_t, and the
     planner's estimate V(s_0) of the latter, Sec. 4.3)."""
     s, _ = env.reset(seed=seed)
-    estimate = planner.value(s)
+    estimate, gamma = planner.value(s), planner.agent.cfg.gamma
     total, discounted, discount, done = 0.0, 0.0, 1.0, False
     while not done:
         s, r, terminated, truncated, _ = env.step(planner.act(s))

@@ -82,13 +82,13 @@ def her_goals(states, goal, K, rng, p_keep=0.5):
     return goals, source
 
 
-def store_episode(buffer, states, actions, rewards, terminated, goal, K, rng, reached):
+def store_episode(buffer, states, actions, rewards, terminated, goal, K, rng, reached, p_keep=0.5):
     """Relabel one goal episode with `her_goals`, label r_g = 1[s_{t+1} reached g_t]
     with the reach test `reached(s, g)`, and store its T transitions in `buffer`.
 
     `terminated[t]` is True only where the environment itself terminated at s_{t+1}.
     """
     states = np.asarray(states)
-    goals, _ = her_goals(states, goal, K, rng)
+    goals, _ = her_goals(states, goal, K, rng, p_keep)
     r_g = reached(states[1:], goals).astype(buffer.r_g.dtype)
     buffer.add(states[:-1], actions, rewards, r_g, states[1:], goals, terminated)

@@ -16,10 +16,11 @@ import json
 import os
 import platform
 import queue
+import signal
 import sys
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor, wait, FIRST_COMPLETED
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, fields, replace
 from multiprocessing import get_context
 
@@ -58,11 +59,6 @@ QUICK = dict(steps=600, eval_every=300, seeds=2, waypoints=40, plan_episodes=2,
 _queue = None  # where a worker sends progress and rows; set in each worker process
 
 
-def _init_worker(q):
-    global _queue
-    _queue = q
-
-
 def _send(kind, **message):
     if _queue is not None:
         _queue.put((kind, message))
@@ -88,15 +84,22 @@ def run_seed(spec):
     return rows
 
 
+def make_config(s, method):
+    """The gcplan.Config that `method` trains with under the settings s."""
+    from gcplan import Config
+    return Config(hidden=tuple(s.hidden), clipped=method != "planner_noclip",
+                  plan_solver=s.solver, plan_bounds=s.bounds,
+                  plan_max_segment=s.max_segment or None)
+
+
 def train_method(method, s, seed, delta, out, progress=(0, 1)):
     """Train one method for s.steps environment steps, evaluating every s.eval_every."""
     import gymnasium as gym
-    from gcplan import Agent, Config, dqn_episode, goal_episode
+    from gcplan import Agent, dqn_episode, goal_episode
     from replay import ReplayBuffer
 
     env, eval_env = gym.make(ENVS[s.env]), gym.make(ENVS[s.env])
-    cfg = Config(hidden=tuple(s.hidden), clipped=method != "planner_noclip",
-                 plan_solver=s.solver, plan_bounds=s.bounds, plan_max_segment=s.max_segment or None)
+    cfg = make_config(s, method)
     # Both goal-conditioned variants start from the same networks and random stream.
     rng = np.random.default_rng([seed, 2 if method == "dqn" else 1])
     state_dim = env.observation_space.shape[0]
@@ -105,13 +108,15 @@ def train_method(method, s, seed, delta, out, progress=(0, 1)):
     rows, latest, step, next_eval = [], {}, 0, s.eval_every
     t0 = last_sent = time.time()
     while step < s.steps:
+        budget = min(next_eval, s.steps) - step
         if method == "dqn":
-            n, _ = dqn_episode(env, agent, buffer, rng, max_steps=next_eval - step)
+            n, _ = dqn_episode(env, agent, buffer, rng, max_steps=budget)
         else:
-            n, _ = goal_episode(env, agent, buffer, delta, rng, max_steps=next_eval - step)
+            n, _ = goal_episode(env, agent, buffer, delta, rng, max_steps=budget)
         step += n
-        if step >= next_eval:
-            # Common random numbers: all methods are evaluated on the same start states.
+        if step >= next_eval or step == s.steps:
+            # Common random numbers: planner and planner_noclip see the same goals,
+            # waypoints are drawn alike, and plan episodes start from the same states.
             metrics, waypoints = evaluate(method, agent, buffer, eval_env, delta, s,
                                           np.random.default_rng([seed, 3, step]))
             new = [dict(seed=seed, method=method, step=step, metric=m, value=v)
@@ -141,7 +146,7 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     gc_true, gc_est = gc_evaluate(env, agent, delta, rng, s.gc_episodes)
     waypoints = buffer.sample_states(s.waypoints, rng)
     planner = Planner(agent, waypoints, buffer.reward_range())
-    runs = np.array([plan_episode(env, planner, int(rng.integers(2**31)), agent.cfg.gamma)
+    runs = np.array([plan_episode(env, planner, int(rng.integers(2**31)))
                      for _ in range(s.plan_episodes)])
     metrics = {"gc_return": gc_true, "external_return": runs[:, 0].mean(),
                "gc_value_true": gc_true, "gc_value_est": gc_est,
@@ -274,6 +279,8 @@ def parse_settings(argv):
     given = {f.name: getattr(a, f.name) for f in fields(Settings)
              if getattr(a, f.name, None) is not None and f.name != "env"}
     s = replace(s, **given)
+    if a.eval_every is None:  # a preset's interval never exceeds the steps asked for
+        s = replace(s, eval_every=min(s.eval_every, s.steps))
     for name in ("steps", "eval_every", "seeds", "waypoints", "plan_episodes", "gc_episodes"):
         if getattr(s, name) < 1:
             raise SystemExit(_fail(f"--{name.replace('_', '-')} must be positive, got {getattr(s, name)}"))
@@ -332,31 +339,51 @@ def _versions():
             "platform": platform.platform()}
 
 
-def run_experiment(s, out):
-    """Run all seeds in parallel processes, writing metrics.csv as evaluations finish;
-    figures and summary.md are drawn from whatever was measured, even if interrupted."""
-    from gcplan import Config
+def _set_blas_threads(n):
+    """BLAS threads of the processes spawned from now on (read when they import NumPy)."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(n)
 
+
+def _seed_process(spec, q):
+    """A worker process: run_seed, its rows and progress sent on q, then "done"/"failed".
+    Ctrl-C is left to the main process, which ends the workers itself."""
+    global _queue
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _queue = q
+    try:
+        run_seed(spec)
+        q.put(("done", {"seed": spec["seed"]}))
+    except Exception as e:  # reported by the main process, which keeps what was measured
+        q.put(("failed", {"seed": spec["seed"], "error": repr(e)}))
+
+
+def run_experiment(s, out):
+    """Run the seeds in parallel processes (at most `jobs` at a time), writing metrics.csv
+    as evaluations finish; figures and summary.md are drawn from whatever was measured,
+    also after Ctrl-C or a failed seed."""
     jobs = min(s.jobs or os.cpu_count() or 1, s.seeds)
     blas_threads = max(1, (os.cpu_count() or 1) // jobs)
+    methods = ["planner", "dqn"] + (["planner_noclip"] if s.bias else [])
     config = {"settings": asdict(s), "seeds": list(range(s.seeds)), "jobs": jobs,
-              "blas_threads": blas_threads, "gcplan.Config": asdict(Config(hidden=s.hidden)),
+              "blas_threads": blas_threads,
+              "gcplan.Config": {m: asdict(make_config(s, m)) for m in methods},
               "versions": _versions(), "command": sys.argv, "started": time.strftime("%c")}
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump(config, f, indent=2)
     metrics_path = os.path.join(out, "metrics.csv")
-    # Spawned workers read the thread count when they import NumPy.
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = str(blas_threads)
+    _set_blas_threads(blas_threads)
     ctx = get_context("spawn")
     q = ctx.Queue()
     progress, t0, interrupted, failure = Progress(), time.time(), False, None
-    specs = [{"settings": asdict(s), "seed": seed, "out": out} for seed in range(s.seeds)]
+    waiting = [{"settings": asdict(s), "seed": seed, "out": out} for seed in range(s.seeds)]
+    running = {}
     with open(metrics_path, "w", newline="") as f:
         writer = csv.DictWriter(f, ["seed", "method", "step", "metric", "value"])
         writer.writeheader()
 
         def drain(timeout):
+            nonlocal failure
             try:
                 while True:
                     kind, m = q.get(timeout=timeout)
@@ -365,30 +392,34 @@ def run_experiment(s, out):
                         writer.writerows(m["rows"])
                         f.flush()
                         progress.evaluated(m["rows"])
-                    else:
+                    elif kind == "progress":
                         progress.update(m)
+                    else:
+                        running.pop(m["seed"]).join()
+                        failure = failure or (m["error"] if kind == "failed" else None)
             except queue.Empty:
                 pass
 
-        pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker, initargs=(q,))
         try:
-            pending = {pool.submit(run_seed, spec) for spec in specs}
-            while pending:
-                done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                drain(0.05)
-                for fut in done:
-                    if fut.exception() is not None:
-                        failure = fut.exception()
-            drain(0.5)
-            pool.shutdown()
+            while waiting or running:
+                while waiting and len(running) < jobs:
+                    spec = waiting.pop(0)
+                    running[spec["seed"]] = ctx.Process(target=_seed_process, args=(spec, q))
+                    running[spec["seed"]].start()
+                drain(0.2)
+                for seed, p in list(running.items()):
+                    if p.exitcode is not None and p.exitcode != 0:  # died without a word
+                        running.pop(seed)
+                        failure = failure or f"seed {seed} exited with code {p.exitcode}"
         except KeyboardInterrupt:
             interrupted = True
-            pool.shutdown(wait=False, cancel_futures=True)
+            for p in running.values():
+                p.terminate()
             drain(0.5)
     wall = time.time() - t0
     table = read_metrics(metrics_path)
     config.update(wall_seconds=round(wall, 1), interrupted=interrupted,
-                  failed=repr(failure) if failure else None)
+                  failed=failure)
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump(config, f, indent=2)
     if not table:
@@ -403,7 +434,7 @@ def run_experiment(s, out):
     print("\n" + header + summary)
     print(f"results in {out}: metrics.csv, config.json, summary.md, {', '.join(figures)}")
     if failure:
-        print(f"run.py: error: a seed failed: {failure!r}", file=sys.stderr)
+        print(f"run.py: error: a seed failed: {failure}", file=sys.stderr)
         return 1
     return 130 if interrupted else 0
 
@@ -424,20 +455,18 @@ def replan_one(task):
     """Evaluate one planner variant on one saved agent: mean return, the discounted
     return and the planner's estimate of it, and the time to pre-plan."""
     import gymnasium as gym
-    from gcplan import Agent, Config
+    from gcplan import Agent
     from planner import Planner, plan_episode
 
     path, env_name, variant, episodes = task
-    agent, arrays = Agent.load(path, Config())
-    agent.cfg = replace(agent.cfg, **VARIANTS[variant])
+    agent, arrays = Agent.load(path, **VARIANTS[variant])
     env = gym.make(ENVS[env_name])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
         t = time.perf_counter()
         planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]))
         preplan = time.perf_counter() - t
-    runs = np.array([plan_episode(env, planner, 10_000 + i, agent.cfg.gamma)
-                     for i in range(episodes)])
+    runs = np.array([plan_episode(env, planner, 10_000 + i) for i in range(episodes)])
     return {"variant": variant, "path": path, "return": runs[:, 0].mean(),
             "worst": runs[:, 0].min(), "true": runs[:, 1].mean(), "estimate": runs[:, 2].mean(),
             "converged": planner.info["converged"], "preplan_s": preplan}
@@ -450,10 +479,13 @@ def replan(run_dir, episodes=20, jobs=0):
     paths = sorted(glob.glob(os.path.join(run_dir, "seed*_planner.npz")))
     if not paths:
         raise SystemExit(_fail(f"no seed*_planner.npz in {run_dir!r}: give a run's folder"))
-    env_name = json.load(open(os.path.join(run_dir, "config.json")))["settings"]["env"]
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            env_name = json.load(f)["settings"]["env"]
+    except (OSError, KeyError, ValueError) as e:
+        raise SystemExit(_fail(f"cannot read the run's config.json in {run_dir!r}: {e}"))
     tasks = [(p, env_name, v, episodes) for v in VARIANTS for p in paths]
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = "1"
+    _set_blas_threads(1)
     with ProcessPoolExecutor(jobs or os.cpu_count(), mp_context=get_context("spawn")) as pool:
         results = list(pool.map(replan_one, tasks))
     lines = [f"# {ENVS[env_name]}: planner variants on the agents of {run_dir}",
@@ -495,7 +527,7 @@ def _bench_agent(seed=0):
     env = gym.make("CartPole-v1")
     rng = np.random.default_rng(seed)
     agent = Agent(4, 2, Config(), rng)
-    return env, agent, ReplayBuffer(100_000, 4), goal_scale(env, rng), rng
+    return env, agent, ReplayBuffer(100_000, 4), goal_scale(env, rng, Config().delta_steps), rng
 
 
 def _train_steps(env, agent, buffer, delta, rng, steps):
@@ -534,10 +566,10 @@ def bench_planning(quick, agent_path):
     """Pre-plan (pairwise evaluation of the four networks), the DP and acting, against the
     sgemm rate of the network's widest layer measured here, in this process's threads."""
     import tracemalloc
-    from gcplan import Agent, Config
+    from gcplan import Agent
     from planner import Planner, pair_values, solve
 
-    agent, arrays = Agent.load(agent_path, Config())
+    agent, arrays = Agent.load(agent_path)
     states = arrays["waypoints"]
     chunk = 4096
     a = np.ones((chunk, 400), np.float32)
@@ -576,8 +608,7 @@ def bench_planning(quick, agent_path):
 
 def _in_process(fn, *args, threads=1, processes=1):
     """Run fn(*args) in `processes` fresh processes at once, each with `threads` BLAS threads."""
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = str(threads)
+    _set_blas_threads(threads)
     with ProcessPoolExecutor(processes, mp_context=get_context("spawn")) as pool:
         return [f.result() for f in [pool.submit(fn, *args) for _ in range(processes)]]
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import run
-from gcplan import Agent, Config
+from gcplan import Agent
 from planner import Planner, plan_episode
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -73,11 +73,11 @@ def test_quick_run_writes_metrics_config_figures_summary(quick_run):
 
 def test_saved_agent_plans_again_without_retraining(quick_run):
     out, _ = quick_run
-    agent, arrays = Agent.load(out / "seed0_planner.npz", Config())
+    agent, arrays = Agent.load(out / "seed0_planner.npz")
     assert agent.cfg.hidden == tuple(run.QUICK["hidden"])
     planner = Planner(agent, arrays["waypoints"], reward_range=(1.0, 1.0))
     assert planner.v.shape == (len(arrays["waypoints"]),)
-    total, discounted, estimate = plan_episode(gym.make("CartPole-v1"), planner, 0, 0.99)
+    total, discounted, estimate = plan_episode(gym.make("CartPole-v1"), planner, 0)
     assert 1 <= total <= 500 and 0 < discounted <= total and np.isfinite(estimate)
 
 
