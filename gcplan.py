@@ -159,7 +159,7 @@ class Agent:
             y_r = batch["r"] + not_done * bootstrap(r_both[B:], r_next_target, a_next, cfg.clipped)
             on_policy = (a == np.argmax(q, axis=1)).astype(np.float32)
             losses["loss_r"] = self.R.step(r_both[:B], [c[:B] for c in r_cache], a, y_r, on_policy)
-        for net in (self.Q, self.R) if self.R is not None else (self.Q,):
+        for net in (n for n in (self.Q, self.R) if n is not None):
             polyak(net.target, net.online, cfg.tau)
         return losses
 

@@ -22,6 +22,12 @@ def _check_matrix(name, M, shape=None):
     return M
 
 
+def usable_pairs(edges):
+    """The trusted pairs `edges`, except that a row with no trusted pair keeps all of its
+    pairs (a waypoint must always have a next one)."""
+    return edges | ~edges.any(axis=-1, keepdims=True)
+
+
 def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", tol=1e-6,
           max_iters=3000, return_info=False):
     """The value v[i] = V(w_i) of the best plan from every waypoint, R[i, j] = R_{w_j}(w_i),
@@ -52,17 +58,15 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", tol=
         if M is not None and not (np.min(M) >= 0 and np.max(M) < 1):
             raise ValueError(f"{name} must lie in [0, 1) for the iteration to converge, "
                              f"got range [{np.min(M):.4g}, {np.max(M):.4g}]")
+    R_eval = V_eval = None  # None: evaluate with R and V themselves (Eq. 3)
     if R_target is not None:
         R_eval = np.minimum(R, _check_matrix("R_target", R_target, R.shape))
         V_eval = np.minimum(V, _check_matrix("V_target", V_target, R.shape))
-    else:
-        R_eval, V_eval = R, V
     if edges is not None:
         edges = np.asarray(edges, bool)
         if edges.shape != R.shape:
             raise ValueError(f"edges must be {R.shape}, got shape {edges.shape}")
-        edges = edges | ~edges.any(axis=1, keepdims=True)
-        R = np.where(edges, R, -np.inf)  # excluded from the max, never selected
+        R = np.where(usable_pairs(edges), R, -np.inf)  # excluded from the max, never selected
     if max_iters < 1:
         raise ValueError(f"max_iters must be positive, got {max_iters}")
     if solver not in ("iterate", "policy"):
@@ -92,6 +96,8 @@ def _select(R, V, v, block=64):
 
 def _value_iteration(R, V, R_eval, V_eval, tol, max_iters):
     """v <- R_eval[i, j*] + V_eval[i, j*] v[j*], j* = argmax_j R + V v (Eq. 3 / Eq. 7)."""
+    if R_eval is None:
+        R_eval, V_eval = R, V
     rows = np.arange(len(R))
     v = np.zeros(len(R))  # float64: float32 cannot resolve tol on values near 1/(1-gamma)
     change = np.inf
@@ -127,7 +133,8 @@ def _policy_iteration(R, V, R_eval, V_eval, tol, max_iters):
             break
         seen.add(best.tobytes())
         v = _evaluate(R, V, best)
-    v = _evaluate(R_eval, V_eval, best)
+    if R_eval is not None:
+        v = _evaluate(R_eval, V_eval, best)
     return v, {"iterations": len(seen), "converged": converged, "change": 0.0 if converged else np.inf}
 
 
@@ -226,8 +233,8 @@ class Planner:
         pv = self.pairs(np.atleast_2d(s), targets)
         scores = pv["R"][0] + pv["V"][0] * self.v
         edges = self.trusted(pv["V"][0])
-        if edges is not None and edges.any():
-            scores = np.where(edges, scores, -np.inf)
+        if edges is not None:
+            scores = np.where(usable_pairs(edges), scores, -np.inf)
         return int(np.argmax(scores)), pv
 
     def act(self, s):

@@ -324,3 +324,29 @@ def test_save_load_round_trip(tmp_path):
             assert np.shares_memory(p, other.flat)
         other.flat[:] = 0.0
         assert np.all(other(x) == 0) and not np.all(net(x) == 0)
+
+
+def test_adam_flush_of_subnormal_moments_changes_no_result():
+    """Gradients that stop (a dead ReLU unit) let Adam's moments decay into float32
+    subnormals; flushing them to zero must leave the parameters as they are to float32
+    resolution, while the run without the flush really does hold subnormals."""
+    p0 = np.random.default_rng(0).standard_normal(500).astype(np.float32)
+    runs = {}
+    for flush_every in (0, 1, 100):
+        rng = np.random.default_rng(1)  # the same gradients for every run
+        p = p0.copy()
+        opt = Adam([p], flush_every=flush_every)
+        g = np.zeros_like(p)
+        for t in range(2000):
+            g[:] = rng.standard_normal(500) * 1e-3 if t < 50 else 0.0
+            g[:250] = 0.0 if t >= 20 else g[:250]
+            opt.step([g])
+        runs[flush_every] = (p, opt.m[0], opt.v[0])
+    tiny = np.finfo(np.float32).tiny
+    _, m0, _ = runs[0]
+    assert np.any((m0 != 0) & (np.abs(m0) < tiny)), "the unflushed run should hold subnormals"
+    for flush_every in (1, 100):
+        p, m, v = runs[flush_every]
+        for moment in (m, v):
+            assert not np.any((moment != 0) & (np.abs(moment) < tiny))
+        np.testing.assert_allclose(p, runs[0][0], rtol=np.finfo(np.float32).eps, atol=0)
