@@ -17,7 +17,7 @@ import numpy as np
 
 import mlp
 from mlp import MLP, Adam, polyak
-from replay import store_episode
+from replay import knn_density, store_episode
 
 
 @dataclass
@@ -39,6 +39,11 @@ class Config:
     plan_solver: str = "iterate"        # "iterate" (Eq. 3/7 as in the paper) or "policy"
     plan_bounds: bool = False           # project R onto the bounds from the reward range
     plan_max_segment: int = None        # k_max: trust only pairs with V >= gamma^k_max
+    plan_pessimistic: bool = False      # select waypoints with min(online, target) too
+    # Beyond the paper (Sec. 5, "Goal-selection", "Exploration problem"); defaults = paper.
+    goals: str = "local"                # "local" g = s + d delta z; "frontier"; "mixed"
+    frontier_p: float = 0.5             # "mixed": probability of a frontier goal
+    goal_chain: bool = False            # after reaching g, continue from there (no reset)
 
 
 # ---- goals (Sec. 4.1) ---------------------------------------------------------------
@@ -64,6 +69,24 @@ def sample_goal(s, delta, rng, d_range=(1.0, 10.0)):
     """g = s + d * delta * z, with d ~ Unif[d_range] shared by all components, z ~ N(0, I)."""
     d = rng.uniform(*d_range)
     return (s + d * delta * rng.standard_normal(np.shape(s))).astype(np.float32)
+
+
+def frontier_goal(buffer, delta, rng, candidates=256, reference=4096, k=10):
+    """The least visited of `candidates` states drawn from the replay buffer: the one of
+    lowest k-nearest-neighbour density (`knn_density`, distances in delta units) among a
+    uniform sample of `reference` visited states. Always a state that was visited."""
+    pool = buffer.sample_states(candidates, rng)
+    ref = buffer.sample_states(reference, rng)
+    return pool[int(np.argmin(knn_density(pool, ref, min(k, len(ref)), delta)))]
+
+
+def choose_goal(s, buffer, delta, rng, cfg):
+    """The goal of a new goal episode from s: the paper's local goal, or (cfg.goals
+    "frontier", or "mixed" with probability cfg.frontier_p) a frontier goal."""
+    frontier = cfg.goals == "frontier" or (cfg.goals == "mixed" and rng.random() < cfg.frontier_p)
+    if frontier and len(buffer) > 0:
+        return frontier_goal(buffer, delta, rng)
+    return sample_goal(s, delta, rng, cfg.goal_d)
 
 
 def reached(s, g, delta):
@@ -190,14 +213,20 @@ class Agent:
 
 # ---- data collection (Algorithm 1, episode loop) ------------------------------------
 
-def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True):
-    """One goal episode of Algorithm 1: reset, sample g, run epsilon-greedy pi_g until g is
-    reached or the episode ends (or `max_steps`), an update after every step; then
-    relabel and store. Returns (steps, reached_goal)."""
+def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, start=None):
+    """One goal episode of Algorithm 1: reset (or, chaining, continue from the state
+    `start`), choose g, run epsilon-greedy pi_g until g is reached or the episode ends
+    (or `max_steps`), an update after every step; then relabel and store.
+
+    Returns (steps, reached_goal, next_start): next_start is the state to continue from
+    when the goal was reached and cfg.goal_chain is set, else None (a terminal or
+    truncated state is never carried into a new goal episode)."""
     cfg = agent.cfg
-    s, _ = env.reset(seed=int(rng.integers(2**31)))
-    s = np.asarray(s, np.float32)
-    g = sample_goal(s, delta, rng, cfg.goal_d)
+    if start is None:
+        s = np.asarray(env.reset(seed=int(rng.integers(2**31)))[0], np.float32)
+    else:
+        s = start
+    g = choose_goal(s, buffer, delta, rng, cfg)
     states, actions, rewards, terminals = [s], [], [], []
     while True:
         a = agent.act(s, g, rng, cfg.epsilon)
@@ -207,11 +236,12 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True):
         if learn and len(buffer) >= cfg.batch_size:
             agent.update(buffer.sample(cfg.batch_size, rng))
         hit = bool(reached(s, g, delta))
-        if hit or terminated or truncated or (max_steps is not None and len(actions) >= max_steps):
+        ended = terminated or truncated
+        if hit or ended or (max_steps is not None and len(actions) >= max_steps):
             break
     store_episode(buffer, states, actions, rewards, terminals, g, cfg.her_k, rng,
                   lambda s_, g_: reached(s_, g_, delta), cfg.her_p_keep)
-    return len(actions), hit
+    return len(actions), hit, (s if cfg.goal_chain and hit and not ended else None)
 
 
 def dqn_episode(env, agent, buffer, rng, max_steps=None, learn=True):

@@ -28,14 +28,18 @@ def usable_pairs(edges):
     return edges | ~edges.any(axis=-1, keepdims=True)
 
 
-def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", tol=1e-6,
-          max_iters=3000, return_info=False):
+def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pessimistic=False,
+          tol=1e-6, max_iters=3000, return_info=False):
     """The value v[i] = V(w_i) of the best plan from every waypoint, R[i, j] = R_{w_j}(w_i),
     V[i, j] = V_{w_j}(w_i).
 
     Without targets, the fixed point of Eq. 3, v[i] = max_j R[i, j] + V[i, j] v[j].
     With targets, Eq. 7: select j* = argmax_j R[i, j] + V[i, j] v[j] with the online
     values, evaluate v[i] = min(R, R')[i, j*] + min(V, V')[i, j*] v[j*] with the min.
+    With targets and `pessimistic` (beyond the paper): the online and target networks as
+    an ensemble of two, aggregated pessimistically for selection and evaluation alike,
+    v[i] = max_j min(R[i, j] + V[i, j] v[j], R'[i, j] + V'[i, j] v[j]) (a contraction,
+    like Eq. 3, for rewards of either sign).
     `edges` (boolean, optional) restricts the max to the trusted pairs; a row without
     any trusted pair keeps all of its pairs.
 
@@ -46,6 +50,7 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", tol=
       selection j* by a linear solve, re-select, until the selection repeats); with
       targets its final selection is then evaluated exactly with the min, as in Eq. 7.
       Always converges, and the values are those of one concrete waypoint plan.
+      (Not with `pessimistic`, whose backup is not linear in v for a fixed selection.)
 
     Non-convergence is reported with a RuntimeWarning. With `return_info` also returns
     {"iterations", "converged", "change"}.
@@ -58,52 +63,68 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", tol=
         if M is not None and not (np.min(M) >= 0 and np.max(M) < 1):
             raise ValueError(f"{name} must lie in [0, 1) for the iteration to converge, "
                              f"got range [{np.min(M):.4g}, {np.max(M):.4g}]")
-    R_eval = V_eval = None  # None: evaluate with R and V themselves (Eq. 3)
+    if solver not in ("iterate", "policy"):
+        raise ValueError(f"solver must be 'iterate' or 'policy', got {solver!r}")
+    if pessimistic and (R_target is None or solver == "policy"):
+        raise ValueError("pessimistic needs R_target and V_target, and solver='iterate'")
+    if max_iters < 1:
+        raise ValueError(f"max_iters must be positive, got {max_iters}")
+    select = [(R, V)]  # the (R, V) pairs whose min backup selects j*, and evaluates it
+    evaluate = select
     if R_target is not None:
-        R_eval = np.minimum(R, _check_matrix("R_target", R_target, R.shape))
-        V_eval = np.minimum(V, _check_matrix("V_target", V_target, R.shape))
+        target = (_check_matrix("R_target", R_target, R.shape),
+                  _check_matrix("V_target", V_target, R.shape))
+        if pessimistic:
+            select = evaluate = [(R, V), target]
+        else:
+            evaluate = [(np.minimum(R, target[0]), np.minimum(V, target[1]))]
     if edges is not None:
         edges = np.asarray(edges, bool)
         if edges.shape != R.shape:
             raise ValueError(f"edges must be {R.shape}, got shape {edges.shape}")
-        R = np.where(usable_pairs(edges), R, -np.inf)  # excluded from the max, never selected
-    if max_iters < 1:
-        raise ValueError(f"max_iters must be positive, got {max_iters}")
-    if solver not in ("iterate", "policy"):
-        raise ValueError(f"solver must be 'iterate' or 'policy', got {solver!r}")
+        usable = usable_pairs(edges)  # the others are excluded from the max, never selected
+        select = [(np.where(usable, R_, -np.inf), V_) for R_, V_ in select]
+    if R_target is None:
+        evaluate = select  # Eq. 3: the selecting values evaluate, too
     step = _policy_iteration if solver == "policy" else _value_iteration
-    v, info = step(R, V, R_eval, V_eval, tol, max_iters)
+    v, info = step(select, evaluate, tol, max_iters)
     if not info["converged"]:
         warnings.warn(f"waypoint DP ({solver}) did not converge in {info['iterations']} "
                       f"iterations (last change {info['change']:.3g})", RuntimeWarning, stacklevel=2)
     return (v, info) if return_info else v
 
 
-def _select(R, V, v, block=64):
-    """j*[i] = argmax_j R[i, j] + V[i, j] v[j], in float64, a block of rows at a time so
-    that the scores stay in cache."""
-    n, m = R.shape
+def _select(members, v, block=64):
+    """j*[i] = argmax_j min_k R_k[i, j] + V_k[i, j] v[j] over the (R_k, V_k) of
+    `members`, in float64, a block of rows at a time so that the scores stay in cache."""
+    n, m = members[0][0].shape
     best = np.empty(n, np.int64)
-    scores = np.empty((min(block, n), m))
+    scores, other = np.empty((min(block, n), m)), np.empty((min(block, n), m))
     for lo in range(0, n, block):
         hi = min(n, lo + block)
         s = scores[:hi - lo]
-        np.multiply(V[lo:hi], v, out=s)
-        s += R[lo:hi]
+        for k, (R, V) in enumerate(members):
+            x = s if k == 0 else other[:hi - lo]
+            np.multiply(V[lo:hi], v, out=x)
+            x += R[lo:hi]
+            if k > 0:
+                np.minimum(s, x, out=s)
         np.argmax(s, axis=1, out=best[lo:hi])
     return best
 
 
-def _value_iteration(R, V, R_eval, V_eval, tol, max_iters):
-    """v <- R_eval[i, j*] + V_eval[i, j*] v[j*], j* = argmax_j R + V v (Eq. 3 / Eq. 7)."""
-    if R_eval is None:
-        R_eval, V_eval = R, V
-    rows = np.arange(len(R))
-    v = np.zeros(len(R))  # float64: float32 cannot resolve tol on values near 1/(1-gamma)
+def _backup(members, v, best):
+    """min_k R_k[i, j*] + V_k[i, j*] v[j*] for the selection j* = best."""
+    rows = np.arange(len(best))
+    return np.min([R[rows, best] + V[rows, best] * v[best] for R, V in members], axis=0)
+
+
+def _value_iteration(select, evaluate, tol, max_iters):
+    """v <- backup of `evaluate` at j* = the argmax of `select`'s (Eq. 3 / Eq. 7)."""
+    v = np.zeros(len(select[0][0]))  # float64: float32 cannot resolve tol on values near 1/(1-gamma)
     change = np.inf
     for it in range(1, max_iters + 1):
-        best = _select(R, V, v)
-        v_new = R_eval[rows, best] + V_eval[rows, best] * v[best]
+        v_new = _backup(evaluate, v, _select(select, v))
         change = float(np.max(np.abs(v_new - v)))
         v = v_new
         if change <= tol:
@@ -119,22 +140,23 @@ def _evaluate(R, V, best):
     return np.linalg.solve(A, R[rows, best].astype(np.float64))
 
 
-def _policy_iteration(R, V, R_eval, V_eval, tol, max_iters):
+def _policy_iteration(select, evaluate, tol, max_iters):
     """Exact policy iteration of Eq. 3 on the online (R, V): evaluate the selection j*
     exactly, re-select j* = argmax_j R + V v, stop when the selection repeats. With
-    targets, the selection so found is then evaluated once, exactly, with the min
-    (R_eval, V_eval): selection and evaluation stay decoupled as in Eq. 7, and there is
-    no loop between them that could cycle."""
+    targets, the selection so found is then evaluated once, exactly, with the min:
+    selection and evaluation stay decoupled as in Eq. 7, and there is no loop between
+    them that could cycle."""
+    (R, V), = select
     v, seen, converged = np.zeros(len(R)), set(), False
     for _ in range(max_iters):
-        best = _select(R, V, v)
+        best = _select(select, v)
         if best.tobytes() in seen:
             converged = True
             break
         seen.add(best.tobytes())
         v = _evaluate(R, V, best)
-    if R_eval is not None:
-        v = _evaluate(R_eval, V_eval, best)
+    if evaluate is not select:
+        v = _evaluate(*evaluate[0], best)
     return v, {"iterations": len(seen), "converged": converged, "change": 0.0 if converged else np.inf}
 
 
@@ -194,63 +216,84 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096):
 class Planner:
     """Algorithm 2: pre-plan over the waypoints W, then act by re-planning at every step.
 
-    The agent's Config chooses the variant: `clipped` (Eq. 7, else Eq. 3), `plan_solver`
-    ("iterate" as in the paper, or "policy"), `plan_bounds` (project R onto the bounds
-    that V and the reward range `reward_range = (r_lo, r_hi)` imply, `reward_bounds`)
-    and `plan_max_segment` k_max (trust only pairs with V >= gamma^k_max).
+    The Config (`cfg`, default the agent's) chooses the variant: `clipped` (Eq. 7, else
+    Eq. 3), `plan_solver` ("iterate" as in the paper, or "policy"), `plan_bounds`
+    (project R onto the bounds that V and the reward range `reward_range = (r_lo, r_hi)`
+    imply, `reward_bounds`), `plan_max_segment` k_max (trust only pairs with
+    V >= gamma^k_max) and `plan_pessimistic` (the online and target networks as an
+    ensemble of two, aggregated by the min, in pre-planning and acting; see `solve`). `preplanned` may give `pair_values(agent, W, W)`
+    already computed (with targets), so that several variants share one pre-plan.
     """
 
-    def __init__(self, agent, waypoints, reward_range=None, chunk_pairs=4096):
-        self.agent, self.chunk_pairs, cfg = agent, chunk_pairs, agent.cfg
+    def __init__(self, agent, waypoints, reward_range=None, cfg=None, preplanned=None,
+                 chunk_pairs=4096):
+        self.agent, self.chunk_pairs = agent, chunk_pairs
+        self.cfg = cfg = agent.cfg if cfg is None else cfg
         if cfg.plan_bounds and reward_range is None:
             raise ValueError("plan_bounds needs the reward range (r_lo, r_hi)")
+        if cfg.plan_pessimistic and not cfg.clipped:
+            raise ValueError("plan_pessimistic needs the target networks (clipped=True)")
         self.reward_range = reward_range if cfg.plan_bounds else None
         self.W = np.asarray(waypoints, np.float32)
         self.targets = cfg.clipped
-        pv = self.pairs(self.W, self.targets)
-        self.v, self.info = solve(pv["R"], pv["V"], pv.get("R_target"), pv.get("V_target"),
-                                  edges=self.trusted(pv["V"]), solver=cfg.plan_solver,
+        if preplanned is None:
+            pv = self.pairs(self.W, self.targets)
+        else:
+            pv = self._project({k: np.array(x) for k, x in preplanned.items()})
+        targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
+        self.v, self.info = solve(pv["R"], pv["V"], *targets, edges=self.trusted(pv["V"]),
+                                  solver=cfg.plan_solver, pessimistic=cfg.plan_pessimistic,
                                   return_info=True)
 
     def pairs(self, S, targets):
         """pair_values of the states S against the waypoints, R projected onto its bounds."""
-        pv = pair_values(self.agent, S, self.W, targets, self.chunk_pairs)
+        return self._project(pair_values(self.agent, S, self.W, targets, self.chunk_pairs))
+
+    def _project(self, pv):
+        """With plan_bounds, R (and R') clipped in place to the bounds that V (V') implies."""
         if self.reward_range is not None:
             for r, v in (("R", "V"), ("R_target", "V_target")):
                 if r in pv:
-                    lower, upper = reward_bounds(pv[v], *self.reward_range, self.agent.cfg.gamma)
+                    lower, upper = reward_bounds(pv[v], *self.reward_range, self.cfg.gamma)
                     np.clip(pv[r], lower, upper, out=pv[r])
         return pv
 
     def trusted(self, V):
         """The pairs short enough to trust, V >= gamma^k_max (None: all of them)."""
-        k_max = self.agent.cfg.plan_max_segment
-        return None if k_max is None else V >= self.agent.cfg.gamma ** k_max
+        k_max = self.cfg.plan_max_segment
+        return None if k_max is None else V >= self.cfg.gamma ** k_max
 
-    def _next_waypoint(self, s, targets):
+    def _next_waypoint(self, s, evaluate=False):
         """Algorithm 2's s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the trusted
-        waypoints, and the pair values of s against all waypoints."""
+        waypoints (with plan_pessimistic the min of that and R' + V' V(s')); returns its
+        index, its score and the pair values of s. The target networks run only where
+        they are needed."""
+        targets = self.targets and (evaluate or self.cfg.plan_pessimistic)
         pv = self.pairs(np.atleast_2d(s), targets)
         scores = pv["R"][0] + pv["V"][0] * self.v
+        if self.cfg.plan_pessimistic:
+            np.minimum(scores, pv["R_target"][0] + pv["V_target"][0] * self.v, out=scores)
         edges = self.trusted(pv["V"][0])
         if edges is not None:
             scores = np.where(usable_pairs(edges), scores, -np.inf)
-        return int(np.argmax(scores)), pv
+        j = int(np.argmax(scores))
+        return j, float(scores[j]), pv
 
     def act(self, s):
         """s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s'); return pi_{s_next}(s)."""
-        j, pv = self._next_waypoint(s, targets=False)
+        j, _, pv = self._next_waypoint(s)
         return int(pv["a"][0, j])
 
     def value(self, s):
         """The planner's estimate V(s) of the external discounted return from s: one
-        backup of the pre-planned values, evaluated as in pre-planning (Eq. 7 or Eq. 3)."""
-        j, pv = self._next_waypoint(s, targets=self.targets)
-        if self.targets:
+        backup of the pre-planned values, evaluated as in pre-planning (Eq. 7, Eq. 3, or
+        the pessimistic backup)."""
+        j, score, pv = self._next_waypoint(s, evaluate=True)
+        if self.targets and not self.cfg.plan_pessimistic:  # Eq. 7: evaluate with the min
             R = min(pv["R"][0, j], pv["R_target"][0, j])
             V = min(pv["V"][0, j], pv["V_target"][0, j])
             return float(R + V * self.v[j])
-        return float(pv["R"][0, j] + pv["V"][0, j] * self.v[j])
+        return score
 
 
 def plan_episode(env, planner, seed):
@@ -259,7 +302,7 @@ def plan_episode(env, planner, seed):
     Returns (undiscounted external return, discounted return sum_t gamma^t r_t, and the
     planner's estimate V(s_0) of the latter, Sec. 4.3)."""
     s, _ = env.reset(seed=seed)
-    estimate, gamma = planner.value(s), planner.agent.cfg.gamma
+    estimate, gamma = planner.value(s), planner.cfg.gamma
     total, discounted, discount, done = 0.0, 0.0, 1.0, False
     while not done:
         s, r, terminated, truncated, _ = env.step(planner.act(s))

@@ -4,11 +4,12 @@
     python run.py mountaincar --bias       # with the maximisation-bias study of Sec. 4.3
     python run.py cartpole --quick         # a tiny run of the same code path
 
-Every seed trains, one after the other: the goal-conditioned agent of Algorithm 1,
+Every seed trains the goal-conditioned agent of Algorithm 1,
 evaluated by waypoint planning (Algorithm 2), as method `planner`; the standard-RL
 baseline of Sec. 4.2 as `dqn`; with --bias also the agent without the TD3-style
 correction (Eq. 5 and Eq. 3 instead of Eq. 6 and Eq. 7) as `planner_noclip`.
-One seed is one call `run_seed(spec) -> rows`; seeds run in parallel processes.
+One method of one seed is one call `run_method(spec) -> rows`; they run in parallel
+processes.
 """
 import argparse
 import csv
@@ -47,6 +48,9 @@ class Settings:
     solver: str = "iterate"      # planner DP: "iterate" (the paper) or "policy" (gcplan.Config)
     bounds: bool = False         # project R onto the reward-range bounds
     max_segment: int = 0         # k_max of trusted pairs; 0 = trust every pair
+    ablation: bool = False       # also evaluate every planner of PLANNERS on the same agent
+    goals: str = "local"         # goal selection: "local" (the paper), "frontier", "mixed"
+    chain: bool = False          # goal chaining without reset (beyond the paper)
 
 
 PRESETS = {
@@ -55,6 +59,17 @@ PRESETS = {
 }
 QUICK = dict(steps=600, eval_every=300, seeds=2, waypoints=40, plan_episodes=2,
              gc_episodes=10, hidden=(32, 32))
+
+PLANNERS = {  # the planner variants of --ablation and `replan` (gcplan.Config fields)
+    "paper": {},                                           # Eq. 7, iterated, as in the paper
+    "bounds": dict(plan_bounds=True),                      # + R projected onto its bounds
+    "bounds+cutoff": dict(plan_bounds=True, plan_max_segment=20),      # + trusted pairs only
+    "bounds+cutoff+policy": dict(plan_bounds=True, plan_max_segment=20,
+                                 plan_solver="policy"),    # + Eq. 7 by policy iteration
+    "bounds+pessimistic": dict(plan_bounds=True, plan_pessimistic=True),  # + select with min
+    "bounds+cutoff+pessimistic": dict(plan_bounds=True, plan_max_segment=20,
+                                      plan_pessimistic=True),
+}
 
 _queue = None  # where a worker sends progress and rows; set in each worker process
 
@@ -66,33 +81,45 @@ def _send(kind, **message):
 
 # ---- one seed ------------------------------------------------------------------------
 
-def run_seed(spec):
-    """Train and evaluate every method for one seed, saving the goal-conditioned agents;
+def methods_of(s):
+    """The methods trained under the settings s (Sec. 4.2, and Sec. 4.3 with --bias); with
+    goal options beyond the paper also `planner_paper`, the agent with the paper's goals."""
+    beyond = s.goals != "local" or s.chain
+    return (["planner", "dqn"] + (["planner_noclip"] if s.bias else [])
+            + (["planner_paper"] if beyond else []))
+
+
+def run_method(spec):
+    """Train and evaluate one method for one seed, saving a goal-conditioned agent;
     returns the metric rows {seed, method, step, metric, value}. Deterministic in the
-    seed: spec = {"settings": asdict(Settings), "seed": int, "out": folder}."""
+    seed: spec = {"settings": asdict(Settings), "seed": int, "method": str, "out": folder}."""
     import gymnasium as gym
     from gcplan import goal_scale, Config
 
-    s = Settings(**spec["settings"])
-    seed, out = spec["seed"], spec["out"]
+    s, seed = Settings(**spec["settings"]), spec["seed"]
     delta = goal_scale(gym.make(ENVS[s.env]), np.random.default_rng([seed, 0]),
                        Config().delta_steps)
-    methods = ["planner", "dqn"] + (["planner_noclip"] if s.bias else [])
-    rows = []
-    for k, method in enumerate(methods):
-        rows += train_method(method, s, seed, delta, out, progress=(k, len(methods)))
-    return rows
+    return train_method(spec["method"], s, seed, delta, spec["out"])
+
+
+def run_seed(spec):
+    """Every method of one seed, one after the other: spec as for `run_method`, without
+    "method". The experiment runs the (seed, method) pairs in parallel instead."""
+    return [row for method in methods_of(Settings(**spec["settings"]))
+            for row in run_method({**spec, "method": method})]
 
 
 def make_config(s, method):
     """The gcplan.Config that `method` trains with under the settings s."""
     from gcplan import Config
+    paper_goals = method == "planner_paper"
     return Config(hidden=tuple(s.hidden), clipped=method != "planner_noclip",
                   plan_solver=s.solver, plan_bounds=s.bounds,
-                  plan_max_segment=s.max_segment or None)
+                  plan_max_segment=s.max_segment or None,
+                  goals="local" if paper_goals else s.goals, goal_chain=s.chain and not paper_goals)
 
 
-def train_method(method, s, seed, delta, out, progress=(0, 1)):
+def train_method(method, s, seed, delta, out):
     """Train one method for s.steps environment steps, evaluating every s.eval_every."""
     import gymnasium as gym
     from gcplan import Agent, dqn_episode, goal_episode
@@ -105,54 +132,81 @@ def train_method(method, s, seed, delta, out, progress=(0, 1)):
     state_dim = env.observation_space.shape[0]
     agent = Agent(state_dim, env.action_space.n, cfg, rng, goal_conditioned=method != "dqn")
     buffer = ReplayBuffer(min(cfg.buffer_size, s.steps), state_dim)
-    rows, latest, step, next_eval = [], {}, 0, s.eval_every
+    rows, latest, step, next_eval, start = [], {}, 0, s.eval_every, None
     t0 = last_sent = time.time()
     while step < s.steps:
         budget = min(next_eval, s.steps) - step
         if method == "dqn":
             n, _ = dqn_episode(env, agent, buffer, rng, max_steps=budget)
-        else:
-            n, _ = goal_episode(env, agent, buffer, delta, rng, max_steps=budget)
+        else:  # start: where a goal chain goes on (cfg.goal_chain), None for a reset
+            n, _, start = goal_episode(env, agent, buffer, delta, rng, max_steps=budget,
+                                       start=start)
         step += n
         if step >= next_eval or step == s.steps:
             # Common random numbers: planner and planner_noclip see the same goals,
             # waypoints are drawn alike, and plan episodes start from the same states.
-            metrics, waypoints = evaluate(method, agent, buffer, eval_env, delta, s,
+            results, waypoints = evaluate(method, agent, buffer, eval_env, delta, s,
                                           np.random.default_rng([seed, 3, step]))
-            new = [dict(seed=seed, method=method, step=step, metric=m, value=v)
-                   for m, v in metrics.items()]
+            new = [dict(seed=seed, method=name, step=step, metric=m, value=v)
+                   for name, metrics in results.items() for m, v in metrics.items()]
             if waypoints is not None:
                 agent.save(os.path.join(out, f"seed{seed}_{method}.npz"), waypoints=waypoints,
                            delta=delta, reward_range=buffer.reward_range())
             rows += new
-            latest = metrics
+            latest = results[method]
             _send("rows", rows=new)
             next_eval += s.eval_every
         now = time.time()
         if now - last_sent > 0.5 or step >= s.steps:
-            _send("progress", seed=seed, method=method, k=progress[0], n=progress[1],
-                  step=step, total=s.steps, sps=step / max(now - t0, 1e-9), latest=latest)
+            _send("progress", seed=seed, method=method, step=step, total=s.steps,
+                  sps=step / max(now - t0, 1e-9), latest=latest)
             last_sent = now
     return rows
 
 
 def evaluate(method, agent, buffer, env, delta, s, rng):
-    """The evaluation of Sec. 4: returns (metrics, waypoints or None)."""
+    """The evaluation of Sec. 4: returns ({method: metrics}, waypoints or None); with
+    --ablation also a `planner:<variant>` entry for every planner of PLANNERS."""
     from gcplan import dqn_evaluate, gc_evaluate
-    from planner import Planner, plan_episode
+    from planner import pair_values
 
     if method == "dqn":
-        return {"external_return": dqn_evaluate(env, agent, rng, s.plan_episodes)}, None
+        return {method: {"external_return": dqn_evaluate(env, agent, rng, s.plan_episodes)}}, None
     gc_true, gc_est = gc_evaluate(env, agent, delta, rng, s.gc_episodes)
     waypoints = buffer.sample_states(s.waypoints, rng)
-    planner = Planner(agent, waypoints, buffer.reward_range())
-    runs = np.array([plan_episode(env, planner, int(rng.integers(2**31)))
-                     for _ in range(s.plan_episodes)])
-    metrics = {"gc_return": gc_true, "external_return": runs[:, 0].mean(),
-               "gc_value_true": gc_true, "gc_value_est": gc_est,
-               "ext_value_true": runs[:, 1].mean(), "ext_value_est": runs[:, 2].mean(),
-               "plan_converged": planner.info["converged"], "plan_iterations": planner.info["iterations"]}
-    return {m: float(v) for m, v in metrics.items()}, waypoints
+    seeds = [int(x) for x in rng.integers(2**31, size=s.plan_episodes)]
+    t = time.perf_counter()
+    preplanned = pair_values(agent, waypoints, waypoints, targets=agent.cfg.clipped)
+    preplan_s = time.perf_counter() - t
+    variants = {method: agent.cfg}
+    if s.ablation and method == "planner":
+        variants.update({f"planner:{k}": replace(agent.cfg, **v) for k, v in PLANNERS.items()})
+    results = {}
+    for name, cfg in variants.items():
+        results[name] = plan_evaluate(agent, cfg, waypoints, buffer.reward_range(), preplanned,
+                                      env, seeds)
+        results[name]["plan_seconds"] += preplan_s
+    results[method].update(gc_return=gc_true, gc_value_true=gc_true, gc_value_est=gc_est)
+    return results, waypoints
+
+
+def plan_evaluate(agent, cfg, waypoints, reward_range, preplanned, env, seeds):
+    """Waypoint planning (Algorithm 2) with the planner variant `cfg`: one episode per
+    seed, re-planning at every step (Sec. 4.2). Mean return, the discounted return and
+    the planner's estimate V(s_0) of it (Sec. 4.3), whether the DP converged, and the
+    seconds of the DP and the episodes."""
+    from planner import Planner, plan_episode
+
+    t = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
+        planner = Planner(agent, waypoints, reward_range, cfg=cfg, preplanned=preplanned)
+    runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
+    return {"external_return": float(runs[:, 0].mean()), "ext_value_true": float(runs[:, 1].mean()),
+            "ext_value_est": float(runs[:, 2].mean()),
+            "plan_converged": float(planner.info["converged"]),
+            "plan_iterations": float(planner.info["iterations"]),
+            "plan_seconds": time.perf_counter() - t}
 
 
 # ---- results: figures and summary ------------------------------------------------------
@@ -177,16 +231,19 @@ def _curve(per_seed):
 
 
 LABELS = {"planner": "Waypoint-based planning", "dqn": "Standard RL",
-          "planner_noclip": "Waypoint-based planning, no TD3 correction"}
+          "planner_noclip": "Waypoint-based planning, no TD3 correction",
+          "planner_paper": "Waypoint-based planning, the paper's goals"}
 FIGURES = [  # file, title, y label, [(method, metric, label)]
     ("gc_return.png", "Goal-conditioned RL (Fig. 1a/1b)", "discounted goal-conditioned return",
      [("planner", "gc_return", "UVFA with TD3 correction"),
-      ("planner_noclip", "gc_return", "UVFA without")]),
+      ("planner_noclip", "gc_return", "UVFA without"),
+      ("planner_paper", "gc_return", "UVFA, the paper's goals")]),
     ("external_return.png", "Waypoint-based planning (Fig. 1c/1d)",
      "undiscounted external return",
      [("dqn", "external_return", LABELS["dqn"]),
       ("planner", "external_return", LABELS["planner"]),
-      ("planner_noclip", "external_return", LABELS["planner_noclip"])]),
+      ("planner_noclip", "external_return", LABELS["planner_noclip"]),
+      ("planner_paper", "external_return", LABELS["planner_paper"])]),
     ("bias_gc.png", "Maximisation bias, goal-conditioned value (Fig. 1e)",
      "discounted goal-conditioned return",
      [("planner", "gc_value_true", "with TD3: true"), ("planner", "gc_value_est", "with TD3: estimated"),
@@ -197,6 +254,14 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
      [("planner", "ext_value_true", "with TD3: true"), ("planner", "ext_value_est", "with TD3: estimated"),
       ("planner_noclip", "ext_value_true", "without: true"),
       ("planner_noclip", "ext_value_est", "without: estimated")]),
+    ("ablation_return.png", "Planner variants on the same agents (--ablation)",
+     "undiscounted external return",
+     [("dqn", "external_return", LABELS["dqn"])]
+     + [(f"planner:{v}", "external_return", v) for v in PLANNERS]),
+    ("ablation_value.png", "Planner variants: planned V(s0) and true value (--ablation)",
+     "discounted external return",
+     [(f"planner:{v}", metric, f"{v}: {label}") for v in PLANNERS
+      for metric, label in (("ext_value_true", "true"), ("ext_value_est", "estimated"))]),
 ]
 
 
@@ -214,7 +279,8 @@ def draw_figures(table, out, env_name):
         fig, ax = plt.subplots(figsize=(6, 4))
         for method, metric, label in present:
             x, mean, std = _curve(table[(method, metric)])
-            ax.plot(x, mean, label=f"{label} ({len(table[(method, metric)])} seeds)")
+            ax.plot(x, mean, "--" if metric.endswith("_est") else "-",
+                    label=f"{label} ({len(table[(method, metric)])} seeds)")
             ax.fill_between(x, mean - std, mean + std, alpha=0.25)
         ax.set_title(f"{ENVS[env_name]}: {title}")
         ax.set_xlabel("training steps")
@@ -269,6 +335,12 @@ def parse_settings(argv):
     p.add_argument("--bounds", action="store_true", default=None,
                    help="project R onto the bounds the reward range implies")
     p.add_argument("--max-segment", type=int, help="k_max: trust only pairs with V >= gamma^k_max")
+    p.add_argument("--ablation", action="store_true", default=None,
+                   help="also evaluate every planner variant on the same agents")
+    p.add_argument("--goals", choices=("local", "frontier", "mixed"),
+                   help="goal selection (default: local, the paper's)")
+    p.add_argument("--chain", action="store_true", default=None,
+                   help="after reaching a goal, go on from there instead of resetting")
     p.add_argument("--quick", action="store_true", help="a tiny run of the same code path")
     p.add_argument("--out", help="output folder (default runs/<env>/<timestamp>)")
     a = p.parse_args(argv)
@@ -301,24 +373,24 @@ def parse_settings(argv):
 
 
 class Progress:
-    """One line per running seed, rewritten in place on a terminal; elsewhere a line per
-    finished evaluation."""
+    """One line per (seed, method) started, rewritten in place on a terminal; elsewhere a
+    line per finished evaluation."""
 
     def __init__(self, stream=sys.stdout):
         self.stream, self.lines, self.drawn = stream, {}, 0
         self.tty = stream.isatty()
 
     def update(self, m):
-        done = m["k"] * m["total"] + m["step"]
-        eta = (m["n"] * m["total"] - done) / max(m["sps"], 1e-9)
+        eta = (m["total"] - m["step"]) / max(m["sps"], 1e-9)
         latest = "  ".join(f"{k} {v:.3g}" for k, v in m["latest"].items()
                            if k in ("external_return", "gc_return"))
-        self.lines[m["seed"]] = (f"seed {m['seed']}  {m['method']:<14} {m['step']:>7}/{m['total']}"
-                                 f"  {m['sps']:6.0f} steps/s  ETA {eta / 60:5.1f} min  {latest}")
+        self.lines[(m["seed"], m["method"])] = (
+            f"seed {m['seed']}  {m['method']:<14} {m['step']:>7}/{m['total']}"
+            f"  {m['sps']:6.0f} steps/s  ETA {eta / 60:5.1f} min  {latest}")
         if self.tty:
             self.stream.write("\x1b[F" * self.drawn)
-            for seed in sorted(self.lines):
-                self.stream.write("\x1b[2K" + self.lines[seed] + "\n")
+            for key in sorted(self.lines):
+                self.stream.write("\x1b[2K" + self.lines[key] + "\n")
             self.drawn = len(self.lines)
             self.stream.flush()
 
@@ -345,26 +417,30 @@ def _set_blas_threads(n):
         os.environ[var] = str(n)
 
 
-def _seed_process(spec, q):
-    """A worker process: run_seed, its rows and progress sent on q, then "done"/"failed".
-    Ctrl-C is left to the main process, which ends the workers itself."""
+def _task_process(spec, q):
+    """A worker process: run_method, its rows and progress sent on q, then "done" or
+    "failed". Ctrl-C is left to the main process, which ends the workers itself."""
     global _queue
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _queue = q
+    key = {"seed": spec["seed"], "method": spec["method"]}
     try:
-        run_seed(spec)
-        q.put(("done", {"seed": spec["seed"]}))
+        run_method(spec)
+        q.put(("done", key))
     except Exception as e:  # reported by the main process, which keeps what was measured
-        q.put(("failed", {"seed": spec["seed"], "error": repr(e)}))
+        q.put(("failed", {**key, "error": repr(e)}))
 
 
 def run_experiment(s, out):
-    """Run the seeds in parallel processes (at most `jobs` at a time), writing metrics.csv
-    as evaluations finish; figures and summary.md are drawn from whatever was measured,
-    also after Ctrl-C or a failed seed."""
-    jobs = min(s.jobs or os.cpu_count() or 1, s.seeds)
+    """Run every (seed, method) in parallel processes (at most `jobs` at a time, the
+    goal-conditioned agents, which take longest, first), writing metrics.csv as
+    evaluations finish; figures and summary.md are drawn from whatever was measured,
+    also after Ctrl-C or a failed task."""
+    methods = methods_of(s)
+    tasks = [{"settings": asdict(s), "seed": seed, "method": m, "out": out}
+             for m in sorted(methods, key=lambda m: m == "dqn") for seed in range(s.seeds)]
+    jobs = min(s.jobs or os.cpu_count() or 1, len(tasks))
     blas_threads = max(1, (os.cpu_count() or 1) // jobs)
-    methods = ["planner", "dqn"] + (["planner_noclip"] if s.bias else [])
     config = {"settings": asdict(s), "seeds": list(range(s.seeds)), "jobs": jobs,
               "blas_threads": blas_threads,
               "gcplan.Config": {m: asdict(make_config(s, m)) for m in methods},
@@ -376,7 +452,6 @@ def run_experiment(s, out):
     ctx = get_context("spawn")
     q = ctx.Queue()
     progress, t0, interrupted, failure = Progress(), time.time(), False, None
-    waiting = [{"settings": asdict(s), "seed": seed, "out": out} for seed in range(s.seeds)]
     running = {}
     with open(metrics_path, "w", newline="") as f:
         writer = csv.DictWriter(f, ["seed", "method", "step", "metric", "value"])
@@ -395,22 +470,23 @@ def run_experiment(s, out):
                     elif kind == "progress":
                         progress.update(m)
                     else:
-                        running.pop(m["seed"]).join()
+                        running.pop((m["seed"], m["method"])).join()
                         failure = failure or (m["error"] if kind == "failed" else None)
             except queue.Empty:
                 pass
 
         try:
-            while waiting or running:
-                while waiting and len(running) < jobs:
-                    spec = waiting.pop(0)
-                    running[spec["seed"]] = ctx.Process(target=_seed_process, args=(spec, q))
-                    running[spec["seed"]].start()
+            while tasks or running:
+                while tasks and len(running) < jobs:
+                    spec = tasks.pop(0)
+                    key = (spec["seed"], spec["method"])
+                    running[key] = ctx.Process(target=_task_process, args=(spec, q))
+                    running[key].start()
                 drain(0.2)
-                for seed, p in list(running.items()):
+                for key, p in list(running.items()):
                     if p.exitcode is not None and p.exitcode != 0:  # died without a word
-                        running.pop(seed)
-                        failure = failure or f"seed {seed} exited with code {p.exitcode}"
+                        running.pop(key)
+                        failure = failure or f"seed {key[0]} {key[1]} exited with code {p.exitcode}"
         except KeyboardInterrupt:
             interrupted = True
             for p in running.values():
@@ -441,16 +517,6 @@ def run_experiment(s, out):
 
 # ---- python run.py replan RUN: the planner variants on the saved agents ------------------
 
-VARIANTS = {  # gcplan.Config fields of each planner variant
-    "paper (Eq. 7, iterate)": {},
-    "+ bounds": dict(plan_bounds=True),
-    "+ bounds + cutoff k=20": dict(plan_bounds=True, plan_max_segment=20),
-    "+ bounds + policy": dict(plan_bounds=True, plan_solver="policy"),
-    "+ bounds + policy + cutoff k=20": dict(plan_bounds=True, plan_solver="policy",
-                                            plan_max_segment=20),
-}
-
-
 def replan_one(task):
     """Evaluate one planner variant on one saved agent: mean return, the discounted
     return and the planner's estimate of it, and the time to pre-plan."""
@@ -459,7 +525,7 @@ def replan_one(task):
     from planner import Planner, plan_episode
 
     path, env_name, variant, episodes = task
-    agent, arrays = Agent.load(path, **VARIANTS[variant])
+    agent, arrays = Agent.load(path, **PLANNERS[variant])
     env = gym.make(ENVS[env_name])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
@@ -484,7 +550,7 @@ def replan(run_dir, episodes=20, jobs=0):
             env_name = json.load(f)["settings"]["env"]
     except (OSError, KeyError, ValueError) as e:
         raise SystemExit(_fail(f"cannot read the run's config.json in {run_dir!r}: {e}"))
-    tasks = [(p, env_name, v, episodes) for v in VARIANTS for p in paths]
+    tasks = [(p, env_name, v, episodes) for v in PLANNERS for p in paths]
     _set_blas_threads(1)
     with ProcessPoolExecutor(jobs or os.cpu_count(), mp_context=get_context("spawn")) as pool:
         results = list(pool.map(replan_one, tasks))
@@ -492,7 +558,7 @@ def replan(run_dir, episodes=20, jobs=0):
              f"({len(paths)} seeds, {episodes} episodes each; mean +- std over seeds)", "",
              "| variant | return | worst episode | discounted return | estimate V(s0) | "
              "converged | pre-plan s |", "|---|---|---|---|---|---|---|"]
-    for v in VARIANTS:
+    for v in PLANNERS:
         rs = [r for r in results if r["variant"] == v]
         col = lambda k: np.array([r[k] for r in rs], float)
         lines.append(f"| {v} | {col('return').mean():.1f} +- {col('return').std():.1f} | "

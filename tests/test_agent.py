@@ -396,7 +396,7 @@ def test_goal_episode_cartpole():
     params0 = agent.Q.online.flat.copy()
     ends = set()
     for _ in range(10):
-        steps, hit = goal_episode(env, agent, buf, delta, rng)
+        steps, hit, _ = goal_episode(env, agent, buf, delta, rng)
         assert 1 <= steps <= limit
         assert len(buf) == n_before + steps
         lo, hi = n_before, n_before + steps
@@ -441,7 +441,7 @@ def test_goal_episode_max_steps_and_no_learning():
     params0 = agent.Q.online.flat.copy(), agent.R.online.flat.copy()
     for k in range(3):
         n = len(buf)
-        steps, hit = goal_episode(env, agent, buf, delta, rng, max_steps=5, learn=False)
+        steps, hit, _ = goal_episode(env, agent, buf, delta, rng, max_steps=5, learn=False)
         assert steps == 5 and not hit  # CartPole cannot fail within 5 steps from reset
         assert len(buf) == n + 5
         assert not buf.terminated[n:n + 5].any()  # cut short by max_steps: not terminal
@@ -487,3 +487,75 @@ def test_gc_evaluate_bounds():
     true, estimate = gcplan.gc_evaluate(env, agent, delta, rng, episodes=3)
     assert 0.0 <= true <= agent.cfg.gamma
     assert np.isfinite(estimate)
+
+
+# ---- beyond the paper: frontier goals and goal chaining (Sec. 5) -----------------------------
+
+@settings(deadline=None, max_examples=30)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 300), d=st.integers(1, 4))
+def test_frontier_goal_is_always_a_visited_state(seed, n, d):
+    rng = np.random.default_rng(seed)
+    buf = ReplayBuffer(400, d)
+    s = rng.standard_normal((n, d)).astype(np.float32)
+    buf.add(s, np.zeros(n, int), np.zeros(n), np.zeros(n), s + 1, s, np.zeros(n, bool))
+    g = gcplan.frontier_goal(buf, np.ones(d, np.float32), rng)
+    assert np.any(np.all(buf.s[:n] == g, axis=1))
+
+
+def test_frontier_goal_picks_the_rarely_visited_state():
+    """A dense cluster of 200 states and one far-away state: with every state a
+    candidate, the far one has the lowest density and is the goal."""
+    rng = np.random.default_rng(1)
+    s = np.concatenate([rng.normal(0, 0.1, (200, 2)), [[5.0, 5.0]]]).astype(np.float32)
+    buf = ReplayBuffer(300, 2)
+    buf.add(s, np.zeros(201, int), np.zeros(201), np.zeros(201), s, s, np.zeros(201, bool))
+    np.testing.assert_array_equal(gcplan.frontier_goal(buf, np.ones(2, np.float32), rng), s[-1])
+
+
+def test_choose_goal_strategies():
+    """local: the paper's g = s + d delta z (never a stored state); frontier: always a
+    stored state; mixed: both, in proportion frontier_p."""
+    rng = np.random.default_rng(2)
+    s = rng.standard_normal((50, 3)).astype(np.float32)
+    buf = ReplayBuffer(100, 3)
+    buf.add(s, np.zeros(50, int), np.zeros(50), np.zeros(50), s, s, np.zeros(50, bool))
+    delta = np.ones(3, np.float32)
+    stored = lambda g: bool(np.any(np.all(s == g, axis=1)))
+    for goals, share in (("local", 0.0), ("frontier", 1.0), ("mixed", 0.3)):
+        cfg = Config(goals=goals, frontier_p=0.3)
+        hits = [stored(gcplan.choose_goal(s[0], buf, delta, rng, cfg)) for _ in range(400)]
+        assert abs(np.mean(hits) - share) < 0.07, (goals, np.mean(hits))
+    # an empty buffer has no frontier yet: the local goal stands in
+    cfg = Config(goals="frontier")
+    g = gcplan.choose_goal(s[0], ReplayBuffer(10, 3), delta, rng, cfg)
+    assert g.shape == (3,) and not stored(g)
+
+
+@pytest.mark.parametrize("chain", [False, True])
+def test_goal_chaining_continues_only_from_reached_goals(chain):
+    """With goal_chain, an episode that reached its goal hands its last state on and the
+    next goal episode starts there (no reset); an episode that ended by termination or
+    the time limit hands nothing on. Without goal_chain every episode resets."""
+    limit = 30
+    env = gym.make("CartPole-v1", max_episode_steps=limit)
+    rng = np.random.default_rng(3)
+    agent = Agent(4, 2, Config(hidden=(8,), batch_size=4, goal_chain=chain), rng)
+    delta = np.array([0.3, 0.3, 0.05, 0.3], np.float32)  # many goals reached, not all
+    buf = ReplayBuffer(5000, 4)
+    start, elapsed, ends = None, 0, []
+    for _ in range(150):
+        n0 = len(buf)
+        steps, hit, nxt = goal_episode(env, agent, buf, delta, rng, learn=False, start=start)
+        if start is not None:  # it continued from where the previous one ended
+            np.testing.assert_array_equal(buf.s[n0], start)
+        elapsed = (elapsed if start is not None else 0) + steps  # steps since the reset
+        last = n0 + steps - 1
+        terminated, truncated = bool(buf.terminated[last]), elapsed >= limit
+        if chain and hit and not terminated and not truncated:
+            np.testing.assert_array_equal(nxt, buf.s2[last])
+        else:
+            assert nxt is None
+        ends.append((terminated or truncated, nxt is not None))
+        start = nxt
+    if chain:  # both kinds of ending happened
+        assert any(e[1] for e in ends) and any(e[0] for e in ends)

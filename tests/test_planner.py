@@ -589,3 +589,68 @@ def test_trusted_edges(RV, data):
                      max_iters=100_000)
     np.testing.assert_allclose(v, expected, rtol=1e-9, atol=1e-9)
     assert np.all(v <= base + 1e-9)
+
+
+@pytest.mark.parametrize("overrides", [
+    {}, dict(plan_bounds=True), dict(plan_bounds=True, plan_max_segment=3),
+    dict(plan_bounds=True, plan_max_segment=3, plan_solver="policy"), dict(clipped=False),
+    dict(plan_pessimistic=True), dict(plan_pessimistic=True, plan_bounds=True, plan_max_segment=3)])
+def test_planner_shares_one_preplan_between_variants(overrides):
+    """Planner(cfg=variant, preplanned=pair_values(W, W)) plans exactly as the variant
+    computing its own pair values, and leaves the shared pre-plan unchanged; with the
+    bounds no planned value exceeds r_hi / (1 - gamma)."""
+    from dataclasses import replace
+    from gcplan import Agent, Config
+
+    rng = np.random.default_rng(0)
+    agent = Agent(3, 2, Config(hidden=(16, 16)), rng)
+    W = rng.standard_normal((30, 3)).astype(np.float32)
+    cfg = replace(agent.cfg, **overrides)
+    shared = planner.pair_values(agent, W, W)
+    before = {k: x.copy() for k, x in shared.items()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        own = planner.Planner(agent, W, (0.0, 1.0), cfg=cfg)
+        reused = planner.Planner(agent, W, (0.0, 1.0), cfg=cfg, preplanned=shared)
+    np.testing.assert_array_equal(reused.v, own.v)
+    for k in shared:
+        np.testing.assert_array_equal(shared[k], before[k])
+    s = rng.standard_normal(3).astype(np.float32)
+    assert reused.act(s) == own.act(s) and reused.value(s) == own.value(s)
+    if cfg.plan_bounds:
+        assert np.all(own.v <= 1.0 / (1.0 - cfg.gamma) + 1e-6)
+
+
+@settings(max_examples=100, **SETTINGS)
+@given(RV=square_matrices(), data=st.data(), edges=st.booleans())
+def test_pessimistic_ensemble_of_two(RV, data, edges):
+    """pessimistic: the fixed point of v[i] = max_j min(R + V v, R' + V' v)[i, j]
+    (checked by its residual); it converges, it is at most Eq. 3 on the online values
+    alone (the min includes them), with trusted edges too, and for rewards >= 0 at least
+    the Eq. 7 value of the plan the online values select (solver="policy": that plan
+    evaluated with min(R, R') + min(V, V') v, which is below both backups when v >= 0)."""
+    R, V = RV
+    Rt = R - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-1.0, 3.0)))
+    Vt = np.clip(V - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-0.2, 0.5))),
+                 0.0, 0.95)
+    E = np.array(data.draw(hnp.arrays(bool, R.shape))) if edges else None
+    kw = dict(edges=E, tol=1e-12, max_iters=100_000)
+    with strict("iterate"):
+        v = solve(R, V, Rt, Vt, pessimistic=True, **kw)
+        online = solve(R, V, **kw)
+    keep = np.ones(R.shape, bool) if E is None else planner.usable_pairs(E)
+    backup = np.where(keep, np.minimum(R + V * v, Rt + Vt * v), -np.inf).max(axis=1)
+    np.testing.assert_allclose(v, backup, rtol=0, atol=1e-9)
+    assert np.all(v <= online + 1e-8)
+    if R.min() >= 0 and Rt.min() >= 0:
+        with strict("policy"):
+            online_plan = solve(R, V, Rt, Vt, solver="policy", **kw)
+        assert np.all(v >= online_plan - 1e-8)
+
+
+def test_pessimistic_needs_targets_and_iteration():
+    R, V = np.ones((2, 2)), np.full((2, 2), 0.5)
+    with pytest.raises(ValueError, match="pessimistic"):
+        planner.solve(R, V, pessimistic=True)
+    with pytest.raises(ValueError, match="pessimistic"):
+        planner.solve(R, V, R, V, solver="policy", pessimistic=True)

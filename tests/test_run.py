@@ -32,7 +32,7 @@ def quick_settings():
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("quick")
-    proc = _run("cartpole", "--quick", "--bias", "--out", str(out))
+    proc = _run("cartpole", "--quick", "--bias", "--ablation", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     return out, proc
 
@@ -62,12 +62,33 @@ def test_quick_run_writes_metrics_config_figures_summary(quick_run):
     assert config["settings"]["steps"] == s["steps"] and config["settings"]["bias"] is True
     assert {"python", "numpy", "gymnasium"} <= set(config["versions"])
     assert config["interrupted"] is False and config["wall_seconds"] > 0
-    for name in ("gc_return.png", "external_return.png", "bias_gc.png", "bias_external.png"):
+    for name in ("gc_return.png", "external_return.png", "bias_gc.png", "bias_external.png",
+                 "ablation_return.png", "ablation_value.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = (out / "summary.md").read_text()
     for method in ("planner", "dqn", "planner_noclip"):
         assert f"| {method} | external_return | {s['steps']} |" in summary
     assert "| dqn | external_return" in proc.stdout
+
+
+def test_ablation_evaluates_every_planner_on_the_same_agent_and_episodes(quick_run):
+    out, _ = quick_run
+    with open(out / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    value = {(r["seed"], r["method"], r["step"], r["metric"]): float(r["value"]) for r in rows}
+    keys = [k for k in value if k[1] == "planner" and k[3] == "external_return"]
+    assert keys
+    for seed, _, step, _ in keys:
+        for variant in run.PLANNERS:
+            for metric in ("external_return", "ext_value_true", "ext_value_est",
+                           "plan_converged", "plan_seconds"):
+                assert (seed, f"planner:{variant}", step, metric) in value
+        # The default planner is the paper's: the same waypoints and episode seeds give
+        # the same numbers.
+        for metric in ("external_return", "ext_value_true", "ext_value_est"):
+            assert value[(seed, "planner:paper", step, metric)] == value[(seed, "planner", step, metric)]
+        # CartPole's rewards are all 1, so with bounds no plan is worth more than 1/(1-gamma).
+        assert value[(seed, "planner:bounds", step, "ext_value_est")] <= 100 + 1e-3
 
 
 
@@ -84,7 +105,8 @@ def test_saved_agent_plans_again_without_retraining(quick_run):
 def test_run_seed_is_deterministic(tmp_path):
     s = replace(run.Settings(), **{**quick_settings(), "steps": 200, "eval_every": 100})
     spec = {"settings": asdict(s), "seed": 3, "out": str(tmp_path)}
-    first, second = run.run_seed(spec), run.run_seed(spec)
+    measured = lambda rows: [r for r in rows if r["metric"] != "plan_seconds"]  # wall time
+    first, second = measured(run.run_seed(spec)), measured(run.run_seed(spec))
     assert first == second and len(first) > 0
 
 
@@ -108,5 +130,5 @@ def test_replan_evaluates_every_variant_on_the_saved_agents(quick_run):
     out, _ = quick_run
     assert run.replan(str(out), episodes=2, jobs=1) == 0
     text = (out / "replan.md").read_text()
-    for variant in run.VARIANTS:
+    for variant in run.PLANNERS:
         assert f"| {variant} |" in text
