@@ -38,8 +38,10 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
     values, evaluate v[i] = min(R, R')[i, j*] + min(V, V')[i, j*] v[j*] with the min.
     With targets and `pessimistic` (beyond the paper): the online and target networks as
     an ensemble of two, aggregated pessimistically for selection and evaluation alike,
-    v[i] = max_j min(R[i, j] + V[i, j] v[j], R'[i, j] + V'[i, j] v[j]) (a contraction,
-    like Eq. 3, for rewards of either sign).
+    v[i] = max_j min(R, R')[i, j] + min(V[i, j] v[j], V'[i, j] v[j]), the lowest backup
+    that R in [min(R, R'), max(R, R')] and V in [min(V, V'), max(V, V')] allow (for
+    v >= 0 this is Eq. 7's evaluation, for v < 0 the larger V is the pessimistic one);
+    a contraction like Eq. 3.
     `edges` (boolean, optional) restricts the max to the trusted pairs; a row without
     any trusted pair keeps all of its pairs.
 
@@ -75,7 +77,8 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
         target = (_check_matrix("R_target", R_target, R.shape),
                   _check_matrix("V_target", V_target, R.shape))
         if pessimistic:
-            select = evaluate = [(R, V), target]
+            R_low = np.minimum(R, target[0])
+            select = evaluate = [(R_low, V), (R_low, target[1])]
         else:
             evaluate = [(np.minimum(R, target[0]), np.minimum(V, target[1]))]
     if edges is not None:
@@ -265,14 +268,16 @@ class Planner:
 
     def _next_waypoint(self, s, evaluate=False):
         """Algorithm 2's s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the trusted
-        waypoints (with plan_pessimistic the min of that and R' + V' V(s')); returns its
+        waypoints (with plan_pessimistic the pessimistic backup of `solve`); returns its
         index, its score and the pair values of s. The target networks run only where
         they are needed."""
         targets = self.targets and (evaluate or self.cfg.plan_pessimistic)
         pv = self.pairs(np.atleast_2d(s), targets)
-        scores = pv["R"][0] + pv["V"][0] * self.v
-        if self.cfg.plan_pessimistic:
-            np.minimum(scores, pv["R_target"][0] + pv["V_target"][0] * self.v, out=scores)
+        if self.cfg.plan_pessimistic:  # the lowest backup the two networks allow (solve)
+            scores = (np.minimum(pv["R"][0], pv["R_target"][0])
+                      + np.minimum(pv["V"][0] * self.v, pv["V_target"][0] * self.v))
+        else:
+            scores = pv["R"][0] + pv["V"][0] * self.v
         edges = self.trusted(pv["V"][0])
         if edges is not None:
             scores = np.where(usable_pairs(edges), scores, -np.inf)

@@ -45,30 +45,27 @@ class Settings:
     gc_episodes: int = 100       # goal episodes per evaluation of pi_g (Fig. 1a/1b)
     bias: bool = False           # also train planner_noclip (Sec. 4.3)
     hidden: tuple = (400, 300)   # hidden layer widths (Sec. 4.1)
-    solver: str = "iterate"      # planner DP: "iterate" (the paper) or "policy" (gcplan.Config)
-    bounds: bool = False         # project R onto the reward-range bounds
-    max_segment: int = 0         # k_max of trusted pairs; 0 = trust every pair
+    planner: str = "bounds+cutoff+pessimistic"  # the variant of method `planner` (PLANNERS)
     ablation: bool = False       # also evaluate every planner of PLANNERS on the same agent
     goals: str = "local"         # goal selection: "local" (the paper), "frontier", "mixed"
     chain: bool = False          # goal chaining without reset (beyond the paper)
 
 
 PRESETS = {
-    "cartpole": dict(steps=50_000, eval_every=5_000, seeds=3),
+    "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3),
     "mountaincar": dict(steps=100_000, eval_every=10_000, seeds=3),
 }
 QUICK = dict(steps=600, eval_every=300, seeds=2, waypoints=40, plan_episodes=2,
              gc_episodes=10, hidden=(32, 32))
 
-PLANNERS = {  # the planner variants of --ablation and `replan` (gcplan.Config fields)
+PLANNERS = {  # the planner variants of --planner, --ablation and `replan` (Config fields)
     "paper": {},                                           # Eq. 7, iterated, as in the paper
     "bounds": dict(plan_bounds=True),                      # + R projected onto its bounds
     "bounds+cutoff": dict(plan_bounds=True, plan_max_segment=20),      # + trusted pairs only
     "bounds+cutoff+policy": dict(plan_bounds=True, plan_max_segment=20,
                                  plan_solver="policy"),    # + Eq. 7 by policy iteration
-    "bounds+pessimistic": dict(plan_bounds=True, plan_pessimistic=True),  # + select with min
     "bounds+cutoff+pessimistic": dict(plan_bounds=True, plan_max_segment=20,
-                                      plan_pessimistic=True),
+                                      plan_pessimistic=True),  # + the min selects, too
 }
 
 _queue = None  # where a worker sends progress and rows; set in each worker process
@@ -109,13 +106,20 @@ def run_seed(spec):
             for row in run_method({**spec, "method": method})]
 
 
+def planner_config(cfg, name):
+    """cfg with the planner fields (plan_*) of the variant PLANNERS[name], the others at
+    their defaults."""
+    from gcplan import Config
+    default = {f.name: getattr(Config(), f.name) for f in fields(Config) if f.name.startswith("plan_")}
+    return replace(cfg, **{**default, **PLANNERS[name]})
+
+
 def make_config(s, method):
     """The gcplan.Config that `method` trains with under the settings s."""
     from gcplan import Config
-    paper_goals = method == "planner_paper"
-    return Config(hidden=tuple(s.hidden), clipped=method != "planner_noclip",
-                  plan_solver=s.solver, plan_bounds=s.bounds,
-                  plan_max_segment=s.max_segment or None,
+    paper_goals, clipped = method == "planner_paper", method != "planner_noclip"
+    planner = {**PLANNERS[s.planner], **({} if clipped else {"plan_pessimistic": False})}
+    return Config(hidden=tuple(s.hidden), clipped=clipped, **planner,
                   goals="local" if paper_goals else s.goals, goal_chain=s.chain and not paper_goals)
 
 
@@ -179,10 +183,15 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     preplanned = pair_values(agent, waypoints, waypoints, targets=agent.cfg.clipped)
     preplan_s = time.perf_counter() - t
     variants = {method: agent.cfg}
-    if s.ablation and method == "planner":
-        variants.update({f"planner:{k}": replace(agent.cfg, **v) for k, v in PLANNERS.items()})
+    if method == "planner":  # the paper's planner always, every variant with --ablation
+        names = PLANNERS if s.ablation else ["paper"]
+        variants.update({f"planner:{k}": planner_config(agent.cfg, k) for k in names})
     results = {}
     for name, cfg in variants.items():
+        same = [k for k in results if variants[k] == cfg]  # e.g. the default in --ablation
+        if same:
+            results[name] = dict(results[same[0]])
+            continue
         results[name] = plan_evaluate(agent, cfg, waypoints, buffer.reward_range(), preplanned,
                                       env, seeds)
         results[name]["plan_seconds"] += preplan_s
@@ -331,10 +340,8 @@ def parse_settings(argv):
     p.add_argument("--plan-episodes", type=int, help="planner/baseline episodes per evaluation")
     p.add_argument("--gc-episodes", type=int, help="goal episodes per evaluation")
     p.add_argument("--bias", action="store_true", default=None, help="add the Sec. 4.3 study")
-    p.add_argument("--solver", choices=("iterate", "policy"), help="planner DP (default: iterate)")
-    p.add_argument("--bounds", action="store_true", default=None,
-                   help="project R onto the bounds the reward range implies")
-    p.add_argument("--max-segment", type=int, help="k_max: trust only pairs with V >= gamma^k_max")
+    p.add_argument("--planner", choices=tuple(PLANNERS),
+                   help=f"the planner variant (default: {Settings.planner})")
     p.add_argument("--ablation", action="store_true", default=None,
                    help="also evaluate every planner variant on the same agents")
     p.add_argument("--goals", choices=("local", "frontier", "mixed"),
@@ -356,9 +363,8 @@ def parse_settings(argv):
     for name in ("steps", "eval_every", "seeds", "waypoints", "plan_episodes", "gc_episodes"):
         if getattr(s, name) < 1:
             raise SystemExit(_fail(f"--{name.replace('_', '-')} must be positive, got {getattr(s, name)}"))
-    for name in ("jobs", "max_segment"):
-        if getattr(s, name) < 0:
-            raise SystemExit(_fail(f"--{name.replace('_', '-')} must not be negative, got {getattr(s, name)}"))
+    if s.jobs < 0:
+        raise SystemExit(_fail(f"--jobs must not be negative, got {s.jobs}"))
     if s.eval_every > s.steps:
         raise SystemExit(_fail(f"--eval-every ({s.eval_every}) is larger than --steps ({s.steps})"))
     out = a.out or os.path.join("runs", a.env, time.strftime("%Y%m%d-%H%M%S"))
@@ -525,7 +531,8 @@ def replan_one(task):
     from planner import Planner, plan_episode
 
     path, env_name, variant, episodes = task
-    agent, arrays = Agent.load(path, **PLANNERS[variant])
+    agent, arrays = Agent.load(path)
+    agent.cfg = planner_config(agent.cfg, variant)
     env = gym.make(ENVS[env_name])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged

@@ -624,11 +624,12 @@ def test_planner_shares_one_preplan_between_variants(overrides):
 @settings(max_examples=100, **SETTINGS)
 @given(RV=square_matrices(), data=st.data(), edges=st.booleans())
 def test_pessimistic_ensemble_of_two(RV, data, edges):
-    """pessimistic: the fixed point of v[i] = max_j min(R + V v, R' + V' v)[i, j]
+    """pessimistic: the fixed point of v[i] = max_j min(R, R') + min(V v, V' v)[i, j]
     (checked by its residual); it converges, it is at most Eq. 3 on the online values
-    alone (the min includes them), with trusted edges too, and for rewards >= 0 at least
-    the Eq. 7 value of the plan the online values select (solver="policy": that plan
-    evaluated with min(R, R') + min(V, V') v, which is below both backups when v >= 0)."""
+    alone (each backup is at most the online one), with trusted edges too, and for
+    rewards >= 0 at least the Eq. 7 value of the plan the online values select
+    (solver="policy": that plan evaluated with min(R, R') + min(V, V') v, which is the
+    pessimistic backup when v >= 0, so the max over all plans is at least as high)."""
     R, V = RV
     Rt = R - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-1.0, 3.0)))
     Vt = np.clip(V - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-0.2, 0.5))),
@@ -639,7 +640,7 @@ def test_pessimistic_ensemble_of_two(RV, data, edges):
         v = solve(R, V, Rt, Vt, pessimistic=True, **kw)
         online = solve(R, V, **kw)
     keep = np.ones(R.shape, bool) if E is None else planner.usable_pairs(E)
-    backup = np.where(keep, np.minimum(R + V * v, Rt + Vt * v), -np.inf).max(axis=1)
+    backup = np.where(keep, np.minimum(R, Rt) + np.minimum(V * v, Vt * v), -np.inf).max(axis=1)
     np.testing.assert_allclose(v, backup, rtol=0, atol=1e-9)
     assert np.all(v <= online + 1e-8)
     if R.min() >= 0 and Rt.min() >= 0:

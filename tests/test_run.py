@@ -83,10 +83,11 @@ def test_ablation_evaluates_every_planner_on_the_same_agent_and_episodes(quick_r
             for metric in ("external_return", "ext_value_true", "ext_value_est",
                            "plan_converged", "plan_seconds"):
                 assert (seed, f"planner:{variant}", step, metric) in value
-        # The default planner is the paper's: the same waypoints and episode seeds give
-        # the same numbers.
+        # `planner` is the default variant: the same waypoints and episode seeds give the
+        # same numbers.
+        default = f"planner:{run.Settings.planner}"
         for metric in ("external_return", "ext_value_true", "ext_value_est"):
-            assert value[(seed, "planner:paper", step, metric)] == value[(seed, "planner", step, metric)]
+            assert value[(seed, default, step, metric)] == value[(seed, "planner", step, metric)]
         # CartPole's rewards are all 1, so with bounds no plan is worth more than 1/(1-gamma).
         assert value[(seed, "planner:bounds", step, "ext_value_est")] <= 100 + 1e-3
 
