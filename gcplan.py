@@ -39,7 +39,7 @@ class Config:
     plan_solver: str = "iterate"        # "iterate" (Eq. 3/7 as in the paper) or "policy"
     plan_bounds: bool = False           # project R onto the bounds from the reward range
     plan_max_segment: int = None        # k_max: trust only pairs with V >= gamma^k_max
-    plan_pessimistic: bool = False      # select waypoints with min(online, target) too
+    plan_pessimistic: bool = False      # select and evaluate by the lowest backup of Q/Q', R/R'
     # Beyond the paper (Sec. 5, "Goal-selection", "Exploration problem"); defaults = paper.
     goals: str = "local"                # "local" g = s + d delta z; "frontier"; "mixed"
     frontier_p: float = 0.5             # "mixed": probability of a frontier goal

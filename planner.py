@@ -224,8 +224,9 @@ class Planner:
     (project R onto the bounds that V and the reward range `reward_range = (r_lo, r_hi)`
     imply, `reward_bounds`), `plan_max_segment` k_max (trust only pairs with
     V >= gamma^k_max) and `plan_pessimistic` (the online and target networks as an
-    ensemble of two, aggregated by the min, in pre-planning and acting; see `solve`). `preplanned` may give `pair_values(agent, W, W)`
-    already computed (with targets), so that several variants share one pre-plan.
+    ensemble of two, aggregated by the min, in pre-planning and acting; see `solve`).
+    `preplanned` may give `pair_values(agent, W, W)` already computed (with targets), so
+    that several variants share one pre-plan.
     """
 
     def __init__(self, agent, waypoints, reward_range=None, cfg=None, preplanned=None,

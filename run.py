@@ -621,9 +621,15 @@ def bench_training(quick, agent_path=None):
     loop = _timed(lambda: _train_steps(env, agent, buffer, delta, rng, steps), 2 if quick else 3)
     if agent_path:
         agent.save(agent_path, waypoints=buffer.sample_states(2000, rng))
-    return {"updates_per_s": steps / upd[0], "updates_per_s_min": steps / upd[2],
-            "updates_per_s_max": steps / upd[1], "steps_per_s": steps / loop[0],
-            "steps_per_s_min": steps / loop[2], "steps_per_s_max": steps / loop[1]}
+    out = {"updates_per_s": steps / upd[0], "updates_per_s_min": steps / upd[2],
+           "updates_per_s_max": steps / upd[1], "steps_per_s": steps / loop[0],
+           "steps_per_s_min": steps / loop[2], "steps_per_s_max": steps / loop[1]}
+    b = np.ones((400, 300), np.float32)
+    for rows in (32, 4096):  # the update's widest layer, and the pre-plan's, on 1 thread
+        a, repeat = np.ones((rows, 400), np.float32), 100 if rows == 32 else 1
+        gemm = _timed(lambda: [a @ b for _ in range(repeat)], 5 if quick else 20)
+        out[f"sgemm_gflops_1thread_rows{rows}"] = 2 * rows * 400 * 300 * repeat / gemm[0] / 1e9
+    return out
 
 
 def bench_parallel(quick):
@@ -672,10 +678,13 @@ def bench_planning(quick, agent_path):
         dp = time.perf_counter() - t
     out.update({f"dp_ms_per_iter_N{n}": 1e3 * dp / info["iterations"],
                 f"dp_iters_N{n}": info["iterations"], f"dp_converged_N{n}": info["converged"]})
-    agent.cfg = replace(agent.cfg, plan_solver="policy")  # any converged plan will do to act
-    planner = Planner(agent, states[:n])
-    act = _timed(lambda: planner.act(states[-1]), 5 if quick else 50)
-    out[f"act_ms_N{n}"] = 1e3 * act[0]
+    for key, name in (("act_ms", "paper"), ("act_ms_default", Settings.planner)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # any plan will do to act
+            planner = Planner(agent, states[:n], (1.0, 1.0), cfg=planner_config(agent.cfg, name),
+                              preplanned=pv)
+        act = _timed(lambda: planner.act(states[-1]), 5 if quick else 50)
+        out[f"{key}_N{n}"] = 1e3 * act[0]
     return out
 
 
@@ -704,7 +713,9 @@ def bench(quick, out_path="bench.json"):
              f"[{r['updates_per_s_min']:.0f}, {r['updates_per_s_max']:.0f}]"),
             ("training loop of Algorithm 1, 1 thread", f"{r['steps_per_s']:.0f} steps/s",
              f"{r['steps_per_s'] / r['updates_per_s']:.0%} of update rate"),
-            (f"sgemm 4096x400 @ 400x300, {cores} threads", f"{r['sgemm_gflops']:.0f} GFLOP/s", "")]
+            (f"sgemm 4096x400 @ 400x300, {cores} threads", f"{r['sgemm_gflops']:.0f} GFLOP/s", ""),
+            ("sgemm 4096x400 @ 400x300, 1 thread", f"{r['sgemm_gflops_1thread_rows4096']:.0f} GFLOP/s",
+             f"32x400 @ 400x300 (the update's): {r['sgemm_gflops_1thread_rows32']:.0f} GFLOP/s")]
     for n in sorted(int(k[len("preplan_s_N"):]) for k in r if k.startswith("preplan_s_N")):
         rows.append((f"pre-plan N={n}, 4 networks, {cores} threads", f"{r[f'preplan_s_N{n}']:.2f} s",
                      f"{r[f'preplan_gflops_N{n}']:.0f} GFLOP/s = "
@@ -713,7 +724,10 @@ def bench(quick, out_path="bench.json"):
     n = 500 if quick else 1000
     rows += [(f"waypoint DP N={n} (Eq. 7, iterate)", f"{r[f'dp_ms_per_iter_N{n}']:.2f} ms/iteration",
               f"{r[f'dp_iters_N{n}']} iterations, converged {r[f'dp_converged_N{n}']}"),
-             (f"acting N={n} (Algorithm 2 step)", f"{r[f'act_ms_N{n}']:.1f} ms/step", ""),
+             (f"acting N={n} (Algorithm 2 step), paper's planner", f"{r[f'act_ms_N{n}']:.1f} ms/step",
+              "Q and R online"),
+             (f"acting N={n}, default planner ({Settings.planner})",
+              f"{r[f'act_ms_default_N{n}']:.1f} ms/step", "all four networks"),
              ("two seeds in parallel vs one", f"{r['parallel_speedup']:.2f}x",
               f"{r['parallel_steps_per_s_2']:.0f} vs {r['parallel_steps_per_s_1']:.0f} steps/s")]
     print(f"| measurement | value | notes |\n|---|---|---|")
