@@ -251,6 +251,7 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
      "undiscounted external return",
      [("dqn", "external_return", LABELS["dqn"]),
       ("planner", "external_return", LABELS["planner"]),
+      ("planner:paper", "external_return", "the paper's planner (Eq. 7), same agent"),
       ("planner_noclip", "external_return", LABELS["planner_noclip"]),
       ("planner_paper", "external_return", LABELS["planner_paper"])]),
     ("bias_gc.png", "Maximisation bias, goal-conditioned value (Fig. 1e)",

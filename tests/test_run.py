@@ -133,3 +133,19 @@ def test_replan_evaluates_every_variant_on_the_saved_agents(quick_run):
     text = (out / "replan.md").read_text()
     for variant in run.PLANNERS:
         assert f"| {variant} |" in text
+
+
+def test_bench_quick_writes_every_promised_measurement(tmp_path):
+    """`python run.py bench --quick` writes one flat bench.json with the keys the
+    Performance section reads (no timing is asserted: timings belong to the benchmark)."""
+    out = tmp_path / "bench.json"
+    assert run.bench(quick=True, out_path=str(out)) == 0
+    r = json.loads(out.read_text())
+    keys = ["updates_per_s", "steps_per_s", "sgemm_gflops", "sgemm_gflops_1thread_rows32",
+            "sgemm_gflops_1thread_rows4096", "dp_ms_per_iter_N500", "dp_iters_N500",
+            "act_ms_N500", "act_ms_default_N500", "parallel_speedup", "blas"]
+    for n in (250, 500):
+        keys += [f"preplan_s_N{n}", f"preplan_gflops_N{n}", f"preplan_peak_mb_N{n}"]
+    assert set(keys) <= set(r)
+    assert all(np.isfinite(v) and v > 0 for k, v in r.items()
+               if isinstance(v, float) and "peak" not in k)
