@@ -9,6 +9,10 @@ clipped Double-DQN target against maximisation bias (Sec. 3.4, Eq. 6).
 
 The standard-RL baseline of Sec. 4.2 is the same agent with an all-zero goal, the
 external reward and no R-network: it goes through the same `Agent.update`.
+
+Beyond the paper (Sec. 5, "Goal-selection" and "Exploration problem"), off by default:
+goals among the least visited states of the replay buffer (`frontier_goal`) and goal
+chaining, a new goal episode going on from a reached goal (`goal_episode(start=...)`).
 """
 import json
 from dataclasses import asdict, dataclass

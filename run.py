@@ -2,12 +2,16 @@
 
     python run.py cartpole                 # the default experiment (README: wall time)
     python run.py mountaincar --bias       # with the maximisation-bias study of Sec. 4.3
+    python run.py cartpole --ablation      # every planner variant on the same agents
     python run.py cartpole --quick         # a tiny run of the same code path
 
-Every seed trains the goal-conditioned agent of Algorithm 1,
-evaluated by waypoint planning (Algorithm 2), as method `planner`; the standard-RL
-baseline of Sec. 4.2 as `dqn`; with --bias also the agent without the TD3-style
-correction (Eq. 5 and Eq. 3 instead of Eq. 6 and Eq. 7) as `planner_noclip`.
+Every seed trains the goal-conditioned agent of Algorithm 1, evaluated by waypoint
+planning (Algorithm 2) as method `planner` (the variant --planner) and, on the same
+agent, waypoints and start states, by the paper's planner as `planner:paper` (with
+--ablation by every variant of PLANNERS as `planner:<name>`); the standard-RL baseline
+of Sec. 4.2 as `dqn`; with --bias also the agent without the TD3-style correction
+(Eq. 5 and Eq. 3 instead of Eq. 6 and Eq. 7) as `planner_noclip`; with the goal options
+of Sec. 5 (--goals, --chain) also the agent with the paper's goals as `planner_paper`.
 One method of one seed is one call `run_method(spec) -> rows`; they run in parallel
 processes.
 """
