@@ -442,6 +442,11 @@ def _task_process(spec, q):
         q.put(("failed", {**key, "error": repr(e)}))
 
 
+def _interrupt(signum, frame):
+    """Ctrl-C or `kill`: end the run as an interruption that keeps what was measured."""
+    raise KeyboardInterrupt
+
+
 def run_experiment(s, out):
     """Run every (seed, method) in parallel processes (at most `jobs` at a time, the
     goal-conditioned agents, which take longest, first), writing metrics.csv as
@@ -460,6 +465,8 @@ def run_experiment(s, out):
         json.dump(config, f, indent=2)
     metrics_path = os.path.join(out, "metrics.csv")
     _set_blas_threads(blas_threads)
+    for sig in (signal.SIGINT, signal.SIGTERM):  # also where a shell started us ignoring SIGINT
+        signal.signal(sig, _interrupt)
     ctx = get_context("spawn")
     q = ctx.Queue()
     progress, t0, interrupted, failure = Progress(), time.time(), False, None

@@ -4,6 +4,7 @@ a one-line error with exit code 2."""
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
 from dataclasses import asdict, replace
@@ -149,3 +150,28 @@ def test_bench_quick_writes_every_promised_measurement(tmp_path):
     assert set(keys) <= set(r)
     assert all(np.isfinite(v) and v > 0 for k, v in r.items()
                if isinstance(v, float) and "peak" not in k)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_an_interrupted_run_keeps_what_it_measured(tmp_path, sig):
+    """Stopped (kill, or Ctrl-C, even from a shell that started it ignoring SIGINT) once
+    rows exist: the run ends the workers, marks config.json interrupted and still writes
+    the summary and figures from the rows measured; exit code 130."""
+    import time
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "run.py"), "cartpole", "--quick",
+                             "--steps", "100000", "--eval-every", "100", "--out", str(out)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if (out / "metrics.csv").exists() and len((out / "metrics.csv").read_text().splitlines()) > 1:
+            break
+        time.sleep(0.2)
+    proc.send_signal(sig)
+    assert proc.wait(timeout=60) == 130, proc.stderr.read()
+    config = json.loads((out / "config.json").read_text())
+    assert config["interrupted"] is True
+    assert len((out / "metrics.csv").read_text().splitlines()) > 1
+    assert "interrupted" in (out / "summary.md").read_text()
+    assert (out / "external_return.png").exists()
