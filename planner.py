@@ -71,30 +71,41 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
         raise ValueError("pessimistic needs R_target and V_target, and solver='iterate'")
     if max_iters < 1:
         raise ValueError(f"max_iters must be positive, got {max_iters}")
-    select = [(R, V)]  # the (R, V) pairs whose min backup selects j*, and evaluates it
-    evaluate = select
     if R_target is not None:
-        target = (_check_matrix("R_target", R_target, R.shape),
-                  _check_matrix("V_target", V_target, R.shape))
-        if pessimistic:
-            R_low = np.minimum(R, target[0])
-            select = evaluate = [(R_low, V), (R_low, target[1])]
-        else:
-            evaluate = [(np.minimum(R, target[0]), np.minimum(V, target[1]))]
+        R_target = _check_matrix("R_target", R_target, R.shape)
+        V_target = _check_matrix("V_target", V_target, R.shape)
     if edges is not None:
         edges = np.asarray(edges, bool)
         if edges.shape != R.shape:
             raise ValueError(f"edges must be {R.shape}, got shape {edges.shape}")
-        usable = usable_pairs(edges)  # the others are excluded from the max, never selected
-        select = [(np.where(usable, R_, -np.inf), V_) for R_, V_ in select]
-    if R_target is None:
-        evaluate = select  # Eq. 3: the selecting values evaluate, too
+    select, evaluate = backups(R, V, R_target, V_target, pessimistic, edges)
     step = _policy_iteration if solver == "policy" else _value_iteration
     v, info = step(select, evaluate, tol, max_iters)
     if not info["converged"]:
         warnings.warn(f"waypoint DP ({solver}) did not converge in {info['iterations']} "
                       f"iterations (last change {info['change']:.3g})", RuntimeWarning, stacklevel=2)
     return (v, info) if return_info else v
+
+
+def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
+    """(select, evaluate): the (R_k, V_k) pairs whose lowest backup min_k R_k + V_k v
+    selects the next waypoint j*, and those whose lowest backup at j* is its value, for
+    Eq. 3 (online for both), Eq. 7 (online select, min(R, R') + min(V, V') v evaluates)
+    and the pessimistic ensemble (min(R, R') + min(V v, V' v) for both); see `solve`.
+    Pairs outside `edges` (with `usable_pairs`) get R = -inf in `select`: never chosen."""
+    select = evaluate = [(R, V)]
+    if R_target is not None:
+        if pessimistic:
+            R_low = np.minimum(R, R_target)
+            select = evaluate = [(R_low, V), (R_low, V_target)]
+        else:
+            evaluate = [(np.minimum(R, R_target), np.minimum(V, V_target))]
+    if edges is not None:
+        usable = usable_pairs(edges)
+        select = [(np.where(usable, R_, -np.inf), V_) for R_, V_ in select]
+    if R_target is None:
+        evaluate = select  # Eq. 3: the selecting values evaluate, too
+    return select, evaluate
 
 
 def _select(members, v, block=64):
@@ -269,21 +280,15 @@ class Planner:
 
     def _next_waypoint(self, s, evaluate=False):
         """Algorithm 2's s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the trusted
-        waypoints (with plan_pessimistic the pessimistic backup of `solve`); returns its
-        index, its score and the pair values of s. The target networks run only where
-        they are needed."""
+        waypoints (the selecting backups of `backups`); returns its index, its value (the
+        evaluating backup at it) and the pair values of s. The target networks run only
+        where they are needed."""
         targets = self.targets and (evaluate or self.cfg.plan_pessimistic)
         pv = self.pairs(np.atleast_2d(s), targets)
-        if self.cfg.plan_pessimistic:  # the lowest backup the two networks allow (solve)
-            scores = (np.minimum(pv["R"][0], pv["R_target"][0])
-                      + np.minimum(pv["V"][0] * self.v, pv["V_target"][0] * self.v))
-        else:
-            scores = pv["R"][0] + pv["V"][0] * self.v
-        edges = self.trusted(pv["V"][0])
-        if edges is not None:
-            scores = np.where(usable_pairs(edges), scores, -np.inf)
-        j = int(np.argmax(scores))
-        return j, float(scores[j]), pv
+        select, evaluation = backups(pv["R"], pv["V"], pv.get("R_target"), pv.get("V_target"),
+                                     self.cfg.plan_pessimistic, self.trusted(pv["V"]))
+        j = _select(select, self.v)
+        return int(j[0]), float(_backup(evaluation, self.v, j)[0]), pv
 
     def act(self, s):
         """s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s'); return pi_{s_next}(s)."""
@@ -292,14 +297,9 @@ class Planner:
 
     def value(self, s):
         """The planner's estimate V(s) of the external discounted return from s: one
-        backup of the pre-planned values, evaluated as in pre-planning (Eq. 7, Eq. 3, or
+        backup of the pre-planned values, evaluated as in pre-planning (Eq. 3, Eq. 7 or
         the pessimistic backup)."""
-        j, score, pv = self._next_waypoint(s, evaluate=True)
-        if self.targets and not self.cfg.plan_pessimistic:  # Eq. 7: evaluate with the min
-            R = min(pv["R"][0, j], pv["R_target"][0, j])
-            V = min(pv["V"][0, j], pv["V_target"][0, j])
-            return float(R + V * self.v[j])
-        return score
+        return self._next_waypoint(s, evaluate=True)[1]
 
 
 def plan_episode(env, planner, seed):
