@@ -178,8 +178,12 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     from gcplan import dqn_evaluate, gc_evaluate
     from planner import pair_values
 
+    # Exploration (Sec. 5): how many training episodes ended in a terminal state (the
+    # buffer keeps every transition: MountainCar's flag, CartPole's fallen pole).
+    terminations = float(buffer.terminated[:len(buffer)].sum())
     if method == "dqn":
-        return {method: {"external_return": dqn_evaluate(env, agent, rng, s.plan_episodes)}}, None
+        return {method: {"external_return": dqn_evaluate(env, agent, rng, s.plan_episodes),
+                         "train_terminations": terminations}}, None
     gc_true, gc_est = gc_evaluate(env, agent, delta, rng, s.gc_episodes)
     waypoints = buffer.sample_states(s.waypoints, rng)
     seeds = [int(x) for x in rng.integers(2**31, size=s.plan_episodes)]
@@ -199,7 +203,8 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
         results[name] = plan_evaluate(agent, cfg, waypoints, buffer.reward_range(), preplanned,
                                       env, seeds)
         results[name]["plan_seconds"] += preplan_s
-    results[method].update(gc_return=gc_true, gc_value_true=gc_true, gc_value_est=gc_est)
+    results[method].update(gc_return=gc_true, gc_value_true=gc_true, gc_value_est=gc_est,
+                           train_terminations=terminations)
     return results, waypoints
 
 
@@ -268,6 +273,9 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
      [("planner", "ext_value_true", "with TD3: true"), ("planner", "ext_value_est", "with TD3: estimated"),
       ("planner_noclip", "ext_value_true", "without: true"),
       ("planner_noclip", "ext_value_est", "without: estimated")]),
+    ("exploration.png", "Exploration (Sec. 5): terminal states met in training",
+     "training episodes ended in a terminal state",
+     [(m, "train_terminations", LABELS[m]) for m in LABELS]),
     ("ablation_return.png", "Planner variants on the same agents (--ablation)",
      "undiscounted external return",
      [("dqn", "external_return", LABELS["dqn"])]

@@ -52,6 +52,14 @@ def test_quick_run_writes_metrics_config_figures_summary(quick_run):
             for method in ("planner", "planner_noclip"):
                 for metric in run.METRICS:
                     assert (seed, method, step, metric) in seen
+    # Terminal states met in training: a count that never decreases and never exceeds the
+    # steps taken; CartPole's pole falls within 600 steps of a near-random policy.
+    for seed in range(s["seeds"]):
+        for method in ("planner", "dqn", "planner_noclip"):
+            counts = [float(r["value"]) for r in rows if int(r["seed"]) == seed and
+                      r["method"] == method and r["metric"] == "train_terminations"]
+            assert len(counts) == len(steps) and counts == sorted(counts) and counts[0] > 0
+            assert all(c == int(c) and c <= step for c, step in zip(counts, steps))
     for r in rows:
         assert np.isfinite(float(r["value"]))
         if r["metric"] == "external_return":  # CartPole: +1 per step, at most 500
@@ -64,7 +72,7 @@ def test_quick_run_writes_metrics_config_figures_summary(quick_run):
     assert {"python", "numpy", "gymnasium"} <= set(config["versions"])
     assert config["interrupted"] is False and config["wall_seconds"] > 0
     for name in ("gc_return.png", "external_return.png", "bias_gc.png", "bias_external.png",
-                 "ablation_return.png", "ablation_value.png"):
+                 "exploration.png", "ablation_return.png", "ablation_value.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = (out / "summary.md").read_text()
     for method in ("planner", "dqn", "planner_noclip"):
