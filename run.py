@@ -178,8 +178,9 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     from gcplan import dqn_evaluate, gc_evaluate
     from planner import pair_values
 
-    # Exploration (Sec. 5): how many training episodes ended in a terminal state (the
-    # buffer keeps every transition: MountainCar's flag, CartPole's fallen pole).
+    # Exploration (Sec. 5): how many training episodes ended in a terminal state
+    # (MountainCar's flag, CartPole's fallen pole); the buffer holds min(buffer_size,
+    # steps) transitions, every one of them unless buffer_size is set below the steps.
     terminations = float(buffer.terminated[:len(buffer)].sum())
     if method == "dqn":
         return {method: {"external_return": dqn_evaluate(env, agent, rng, s.plan_episodes),
