@@ -295,9 +295,9 @@ def draw_figures(table, out, env_name):
     import matplotlib.pyplot as plt
 
     written = []
+    ablation = any(m.startswith("planner:") and m != "planner:paper" for m, _ in table)
     for name, title, ylabel, lines in FIGURES:
         present = [(m, k, label) for m, k, label in lines if (m, k) in table]
-        ablation = any(m.startswith("planner:") and m != "planner:paper" for m, _ in table)
         if not present or (name.startswith("ablation_") and not ablation):
             continue
         fig, ax = plt.subplots(figsize=(6, 4))
