@@ -88,49 +88,58 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
 
 
 def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
-    """(select, evaluate): the (R_k, V_k) pairs whose lowest backup min_k R_k + V_k v
-    selects the next waypoint j*, and those whose lowest backup at j* is its value, for
-    Eq. 3 (online for both), Eq. 7 (online select, min(R, R') + min(V, V') v evaluates)
-    and the pessimistic ensemble (min(R, R') + min(V v, V' v) for both); see `solve`.
+    """(select, evaluate), each a backup (R_b, V_lo, V_hi) whose value at v is
+    R_b[i, j] + V_b[i, j] v[j] with V_b = V_lo where v[j] >= 0 and V_hi where v[j] < 0:
+    the lowest backup over V in [V_lo, V_hi]. j* = argmax_j of `select` is the next
+    waypoint, `evaluate` at j* its value. Eq. 3: (R, V, V) for both; Eq. 7: select
+    (R, V, V), evaluate (min(R, R'), min(V, V'), min(V, V')); the pessimistic ensemble:
+    (min(R, R'), min(V, V'), max(V, V')) for both, since with a shared R
+    min(R + V v, R + V' v) = R + min(V v, V' v) (see `solve`).
     Pairs outside `edges` (with `usable_pairs`) get R = -inf in `select`: never chosen."""
-    select = evaluate = [(R, V)]
+    select = evaluate = (R, V, V)
     if R_target is not None:
+        R_low, V_low = np.minimum(R, R_target), np.minimum(V, V_target)
         if pessimistic:
-            R_low = np.minimum(R, R_target)
-            select = evaluate = [(R_low, V), (R_low, V_target)]
+            select = evaluate = (R_low, V_low, np.maximum(V, V_target))
         else:
-            evaluate = [(np.minimum(R, R_target), np.minimum(V, V_target))]
+            evaluate = (R_low, V_low, V_low)
     if edges is not None:
-        usable = usable_pairs(edges)
-        select = [(np.where(usable, R_, -np.inf), V_) for R_, V_ in select]
+        select = (np.where(usable_pairs(edges), select[0], -np.inf),) + select[1:]
     if R_target is None:
         evaluate = select  # Eq. 3: the selecting values evaluate, too
     return select, evaluate
 
 
-def _select(members, v, block=64):
-    """j*[i] = argmax_j min_k R_k[i, j] + V_k[i, j] v[j] over the (R_k, V_k) of
-    `members`, in float64, a block of rows at a time so that the scores stay in cache."""
-    n, m = members[0][0].shape
+def _discounts(backup, v):
+    """V_b of `backups` for the values v: V_lo on the columns where v >= 0, V_hi elsewhere.
+    (Rounding is monotone, so V_b v[j] = min(V_lo v[j], V_hi v[j]) exactly.)"""
+    _, lo, hi = backup
+    if lo is hi or np.all(v >= 0):
+        return lo
+    return hi if np.all(v < 0) else np.where(v >= 0, lo, hi)
+
+
+def _select(backup, v, block=64):
+    """j*[i] = argmax_j R_b[i, j] + V_b[i, j] v[j] for the backup (R_b, V_lo, V_hi) of
+    `backups`, in float64, a block of rows at a time so that the scores stay in cache."""
+    R, V = backup[0], _discounts(backup, v)
+    n, m = R.shape
     best = np.empty(n, np.int64)
-    scores, other = np.empty((min(block, n), m)), np.empty((min(block, n), m))
+    scores = np.empty((min(block, n), m))
     for lo in range(0, n, block):
         hi = min(n, lo + block)
         s = scores[:hi - lo]
-        for k, (R, V) in enumerate(members):
-            x = s if k == 0 else other[:hi - lo]
-            np.multiply(V[lo:hi], v, out=x)
-            x += R[lo:hi]
-            if k > 0:
-                np.minimum(s, x, out=s)
+        np.multiply(V[lo:hi], v, out=s)
+        s += R[lo:hi]
         np.argmax(s, axis=1, out=best[lo:hi])
     return best
 
 
-def _backup(members, v, best):
-    """min_k R_k[i, j*] + V_k[i, j*] v[j*] for the selection j* = best."""
+def _backup(backup, v, best):
+    """R_b[i, j*] + V_b[i, j*] v[j*] for the selection j* = best."""
     rows = np.arange(len(best))
-    return np.min([R[rows, best] + V[rows, best] * v[best] for R, V in members], axis=0)
+    R, V = backup[0], _discounts(backup, v)
+    return R[rows, best] + V[rows, best] * v[best]
 
 
 def _value_iteration(select, evaluate, tol, max_iters):
@@ -160,7 +169,7 @@ def _policy_iteration(select, evaluate, tol, max_iters):
     targets, the selection so found is then evaluated once, exactly, with the min:
     selection and evaluation stay decoupled as in Eq. 7, and there is no loop between
     them that could cycle."""
-    (R, V), = select
+    R, V, _ = select
     v, seen, converged = np.zeros(len(R)), set(), False
     for _ in range(max_iters):
         best = _select(select, v)
@@ -170,7 +179,7 @@ def _policy_iteration(select, evaluate, tol, max_iters):
         seen.add(best.tobytes())
         v = _evaluate(R, V, best)
     if evaluate is not select:
-        v = _evaluate(*evaluate[0], best)
+        v = _evaluate(*evaluate[:2], best)
     return v, {"iterations": len(seen), "converged": converged, "change": 0.0 if converged else np.inf}
 
 

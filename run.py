@@ -668,7 +668,7 @@ def bench_planning(quick, agent_path):
     sgemm rate of the network's widest layer measured here, in this process's threads."""
     import tracemalloc
     from gcplan import Agent
-    from planner import Planner, pair_values, solve
+    from planner import Planner, pair_values
 
     agent, arrays = Agent.load(agent_path)
     states = arrays["waypoints"]
@@ -693,20 +693,19 @@ def bench_planning(quick, agent_path):
                     f"preplan_peak_mb_N{n}": peak / 2**20 - result_mb})
     n = sizes_n[-2] if not quick else sizes_n[-1]  # N = 1000 (500 with --quick)
     pv = pair_values(agent, states[:n], states[:n])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # reported as dp_converged
-        t = time.perf_counter()
-        _, info = solve(pv["R"], pv["V"], pv["R_target"], pv["V_target"], return_info=True)
-        dp = time.perf_counter() - t
-    out.update({f"dp_ms_per_iter_N{n}": 1e3 * dp / info["iterations"],
-                f"dp_iters_N{n}": info["iterations"], f"dp_converged_N{n}": info["converged"]})
-    for key, name in (("act_ms", "paper"), ("act_ms_default", Settings.planner)):
+    for dp_key, act_key, name in (("dp", "act_ms_default", Settings.planner),
+                                  ("dp_paper", "act_ms", "paper")):
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # any plan will do to act
+            warnings.simplefilter("ignore", RuntimeWarning)  # reported as dp_converged
+            t = time.perf_counter()  # the DP, and R's projection onto its bounds if any
             planner = Planner(agent, states[:n], (1.0, 1.0), cfg=planner_config(agent.cfg, name),
                               preplanned=pv)
+            dp = time.perf_counter() - t
+        info = planner.info
         act = _timed(lambda: planner.act(states[-1]), 5 if quick else 50)
-        out[f"{key}_N{n}"] = 1e3 * act[0]
+        out.update({f"{dp_key}_ms_per_iter_N{n}": 1e3 * dp / info["iterations"],
+                    f"{dp_key}_iters_N{n}": info["iterations"],
+                    f"{dp_key}_converged_N{n}": info["converged"], f"{act_key}_N{n}": 1e3 * act[0]})
     return out
 
 
@@ -744,8 +743,12 @@ def bench(quick, out_path="bench.json"):
                      f"{r[f'preplan_gflops_N{n}'] / r['sgemm_gflops']:.0%} of sgemm, "
                      f"peak +{r[f'preplan_peak_mb_N{n}']:.0f} MB"))
     n = 500 if quick else 1000
-    rows += [(f"waypoint DP N={n} (Eq. 7, iterate)", f"{r[f'dp_ms_per_iter_N{n}']:.2f} ms/iteration",
+    rows += [(f"waypoint DP N={n}, default planner ({Settings.planner})",
+              f"{r[f'dp_ms_per_iter_N{n}']:.2f} ms/iteration",
               f"{r[f'dp_iters_N{n}']} iterations, converged {r[f'dp_converged_N{n}']}"),
+             (f"waypoint DP N={n}, paper's planner (Eq. 7, iterate)",
+              f"{r[f'dp_paper_ms_per_iter_N{n}']:.2f} ms/iteration",
+              f"{r[f'dp_paper_iters_N{n}']} iterations, converged {r[f'dp_paper_converged_N{n}']}"),
              (f"acting N={n} (Algorithm 2 step), paper's planner", f"{r[f'act_ms_N{n}']:.1f} ms/step",
               "Q and R online"),
              (f"acting N={n}, default planner ({Settings.planner})",

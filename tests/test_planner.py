@@ -649,6 +649,28 @@ def test_pessimistic_ensemble_of_two(RV, data, edges):
         assert np.all(v >= online_plan - 1e-8)
 
 
+@settings(max_examples=100, **SETTINGS)
+@given(data=st.data(), n=st.integers(1, 70), m=st.integers(1, 6), edges=st.booleans())
+def test_pessimistic_backup_is_the_lowest_member_bit_for_bit(data, n, m, edges):
+    """The pessimistic backup as one backup, R_low + V_b v with V_b = min(V, V') where
+    v[j] >= 0 and max(V, V') where v[j] < 0, selects and evaluates exactly (bit for bit)
+    as the ensemble min(R_low + V v, R_low + V' v) written out, for float32 pair values
+    and float64 values of either sign (n > 64 rows crosses a block of `_select`)."""
+    f32 = st.floats(-50.0, 50.0, width=32)
+    R, Rt = (data.draw(hnp.arrays(np.float32, (n, m), elements=f32)) for _ in range(2))
+    V, Vt = (data.draw(hnp.arrays(np.float32, (n, m), elements=st.floats(0.0, float(np.float32(0.99)), width=32)))
+             for _ in range(2))
+    v = data.draw(hnp.arrays(np.float64, m, elements=st.floats(-100.0, 100.0)))
+    E = np.array(data.draw(hnp.arrays(bool, (n, m)))) if edges else None
+    select, evaluate = planner.backups(R, V, Rt, Vt, pessimistic=True, edges=E)
+    best = planner._select(select, v)
+    R_low = np.minimum(R, Rt)
+    ensemble = np.minimum(V * v + R_low, Vt * v + R_low)
+    usable = np.ones((n, m), bool) if E is None else planner.usable_pairs(E)
+    np.testing.assert_array_equal(best, np.argmax(np.where(usable, ensemble, -np.inf), axis=1))
+    np.testing.assert_array_equal(planner._backup(evaluate, v, best), ensemble[np.arange(n), best])
+
+
 def test_pessimistic_needs_targets_and_iteration():
     R, V = np.ones((2, 2)), np.full((2, 2), 0.5)
     with pytest.raises(ValueError, match="pessimistic"):

@@ -151,7 +151,7 @@ def test_bench_quick_writes_every_promised_measurement(tmp_path):
     assert run.bench(quick=True, out_path=str(out)) == 0
     r = json.loads(out.read_text())
     keys = ["updates_per_s", "steps_per_s", "sgemm_gflops", "sgemm_gflops_1thread_rows32",
-            "sgemm_gflops_1thread_rows4096", "dp_ms_per_iter_N500", "dp_iters_N500",
+            "sgemm_gflops_1thread_rows4096", "dp_ms_per_iter_N500", "dp_iters_N500", "dp_paper_ms_per_iter_N500",
             "act_ms_N500", "act_ms_default_N500", "parallel_speedup", "blas"]
     for n in (250, 500):
         keys += [f"preplan_s_N{n}", f"preplan_gflops_N{n}", f"preplan_peak_mb_N{n}"]
