@@ -138,8 +138,8 @@ def _select(backup, v, block=64):
 def _backup(backup, v, best):
     """R_b[i, j*] + V_b[i, j*] v[j*] for the selection j* = best."""
     rows = np.arange(len(best))
-    R, V = backup[0], _discounts(backup, v)
-    return R[rows, best] + V[rows, best] * v[best]
+    R, lo, hi = (M[rows, best] for M in backup)
+    return R + np.where(v[best] >= 0, lo, hi) * v[best]
 
 
 def _value_iteration(select, evaluate, tol, max_iters):
