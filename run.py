@@ -720,6 +720,7 @@ def bench(quick, out_path="bench.json"):
     """python run.py bench: print one table and write bench.json (a flat object)."""
     import tempfile
     cores = os.cpu_count() or 1
+    stolen_before = _cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         agent_path = os.path.join(tmp, "agent.npz")
         r = _in_process(bench_training, quick, agent_path)[0]
@@ -727,7 +728,8 @@ def bench(quick, out_path="bench.json"):
     one = _in_process(bench_parallel, quick)[0]
     both = _in_process(bench_parallel, quick, processes=2)
     r.update(parallel_steps_per_s_1=one, parallel_steps_per_s_2=sum(both),
-             parallel_speedup=sum(both) / one, cores=cores, blas=_blas_name(), quick=quick)
+             parallel_speedup=sum(both) / one, cores=cores, blas=_blas_name(), quick=quick,
+             cpu_stolen=_stolen(stolen_before, _cpu_times()))
     with open(out_path, "w") as f:
         json.dump(r, f, indent=2)
     rows = [("update (batch 32, 400-300, Q and R), 1 thread", f"{r['updates_per_s']:.0f} updates/s",
@@ -758,8 +760,28 @@ def bench(quick, out_path="bench.json"):
     print(f"| measurement | value | notes |\n|---|---|---|")
     for row in rows:
         print("| " + " | ".join(row) + " |")
-    print(f"\nBLAS: {r['blas']}; median of repeats after a warm-up, [min, max]; written to {out_path}")
+    stolen = "unknown" if r["cpu_stolen"] is None else f"{r['cpu_stolen']:.0%}"
+    print(f"\nBLAS: {r['blas']}; median of repeats after a warm-up, [min, max]; CPU time taken "
+          f"by other virtual machines during the benchmark (steal): {stolen}; written to {out_path}")
     return 0
+
+
+def _cpu_times():
+    """(steal, total) jiffies of all CPUs from Linux's /proc/stat, or None elsewhere."""
+    try:
+        with open("/proc/stat") as f:
+            jiffies = [int(x) for x in f.readline().split()[1:]]
+        return jiffies[7], sum(jiffies[:8])  # user nice system idle iowait irq softirq steal
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _stolen(before, after):
+    """The fraction of CPU time a hypervisor gave to other machines between two readings:
+    on a shared host, the timings it overlaps are slower than the hardware allows."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1])
 
 
 def _blas_name():
