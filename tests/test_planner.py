@@ -656,10 +656,10 @@ def test_pessimistic_backup_is_the_lowest_member_bit_for_bit(data, n, m, edges):
     v[j] >= 0 and max(V, V') where v[j] < 0, selects and evaluates exactly (bit for bit)
     as the ensemble min(R_low + V v, R_low + V' v) written out, for float32 pair values
     and float64 values of either sign (n > 64 rows crosses a block of `_select`)."""
-    f32 = st.floats(-50.0, 50.0, width=32)
-    R, Rt = (data.draw(hnp.arrays(np.float32, (n, m), elements=f32)) for _ in range(2))
-    V, Vt = (data.draw(hnp.arrays(np.float32, (n, m), elements=st.floats(0.0, float(np.float32(0.99)), width=32)))
-             for _ in range(2))
+    rewards = st.floats(-50.0, 50.0, width=32)
+    discounts = st.floats(0.0, float(np.float32(0.99)), width=32)
+    R, Rt = (data.draw(hnp.arrays(np.float32, (n, m), elements=rewards)) for _ in range(2))
+    V, Vt = (data.draw(hnp.arrays(np.float32, (n, m), elements=discounts)) for _ in range(2))
     v = data.draw(hnp.arrays(np.float64, m, elements=st.floats(-100.0, 100.0)))
     E = np.array(data.draw(hnp.arrays(bool, (n, m)))) if edges else None
     select, evaluate = planner.backups(R, V, Rt, Vt, pessimistic=True, edges=E)
