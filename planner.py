@@ -111,8 +111,10 @@ def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
 
 
 def _discounts(backup, v):
-    """V_b of `backups` for the values v: V_lo on the columns where v >= 0, V_hi elsewhere.
-    (Rounding is monotone, so V_b v[j] = min(V_lo v[j], V_hi v[j]) exactly.)"""
+    """V_b of `backups`, the discount V_{s'}(s) of Eq. 3 / Eq. 7 for the values v: V_lo
+    on the columns where v >= 0, V_hi elsewhere. (Rounding is monotone, so
+    V_b v[j] = min(V_lo v[j], V_hi v[j]) exactly.) Where v has both signs this builds a
+    new (N, N) array, once per iteration."""
     _, lo, hi = backup
     if lo is hi or np.all(v >= 0):
         return lo
@@ -120,8 +122,8 @@ def _discounts(backup, v):
 
 
 def _select(backup, v, block=64):
-    """j*[i] = argmax_j R_b[i, j] + V_b[i, j] v[j] for the backup (R_b, V_lo, V_hi) of
-    `backups`, in float64, a block of rows at a time so that the scores stay in cache."""
+    """The selection of Eq. 3 / Eq. 7 (Algorithm 2's s_next), j*[i] = argmax_j
+    R_b[i, j] + V_b[i, j] v[j] for the backup (R_b, V_lo, V_hi) of `backups`, in float64, a block of rows at a time so that the scores stay in cache."""
     R, V = backup[0], _discounts(backup, v)
     n, m = R.shape
     best = np.empty(n, np.int64)
@@ -136,7 +138,7 @@ def _select(backup, v, block=64):
 
 
 def _backup(backup, v, best):
-    """R_b[i, j*] + V_b[i, j*] v[j*] for the selection j* = best."""
+    """The value of Eq. 3 / Eq. 7 at the selection j* = best, R_b[i, j*] + V_b[i, j*] v[j*]."""
     rows = np.arange(len(best))
     R, lo, hi = (M[rows, best] for M in backup)
     return R + np.where(v[best] >= 0, lo, hi) * v[best]
