@@ -21,7 +21,7 @@ import numpy as np
 
 import mlp
 from mlp import MLP, Adam, polyak
-from replay import knn_density, store_episode
+from replay import knn_density, random_goals, store_episode, trajectory_pairs
 
 
 @dataclass
@@ -34,7 +34,8 @@ class Config:
     tau: float = 5e-3                   # Polyak rate of the target networks
     epsilon: float = 0.05               # epsilon-greedy exploration while collecting
     goal_d: tuple = (1.0, 10.0)         # g = s + d delta z, d ~ Unif[1, 10]
-    her_k: int = 10                     # HER window K (Algorithm 1; not given in the paper)
+    her_k: int = 10                     # HER window K (Algorithm 1; not given in the paper);
+                                        # None: the whole goal episode (beyond the paper)
     her_p_keep: float = 0.5             # "on-policy and off-policy transitions with equal probability"
     clipped: bool = True                # TD3-style target (Eq. 6) and planner (Eq. 7); False: Eq. 5/3
     buffer_size: int = 1_000_000        # replay capacity (not given in the paper)
@@ -48,6 +49,33 @@ class Config:
     goals: str = "local"                # "local" g = s + d delta z; "frontier"; "mixed"
     frontier_p: float = 0.5             # "mixed": probability of a frontier goal
     goal_chain: bool = False            # after reaching g, continue from there (no reset)
+    # Beyond the paper: train on the pairs the planner asks about (README, "Beyond the paper").
+    random_goal_p: float = 0.0          # share of minibatch goals drawn uniformly from the buffer
+    plan_spread: int = 0                # W by farthest-point sampling from this many buffer
+                                        # states (0: N uniform buffer states, the paper)
+
+    def __post_init__(self):
+        """Refuse settings that would silently mean something else."""
+        checks = [
+            (0 < self.gamma < 1, f"gamma must lie in (0, 1), got {self.gamma}"),
+            (self.goals in ("local", "frontier", "mixed"),
+             f"goals must be 'local', 'frontier' or 'mixed', got {self.goals!r}"),
+            (self.plan_solver in ("iterate", "policy"),
+             f"plan_solver must be 'iterate' or 'policy', got {self.plan_solver!r}"),
+            (self.plan_max_segment is None or self.plan_max_segment >= 1,
+             f"plan_max_segment must be None or >= 1, got {self.plan_max_segment}"),
+            (self.her_k is None or self.her_k >= 1, f"her_k must be None or >= 1, got {self.her_k}"),
+            (0 <= self.her_p_keep <= 1 and 0 <= self.frontier_p <= 1 and 0 <= self.random_goal_p <= 1
+             and 0 <= self.epsilon <= 1,
+             "her_p_keep, frontier_p, random_goal_p and epsilon are probabilities in [0, 1]"),
+            (self.batch_size >= 1 and self.buffer_size >= 1 and self.delta_steps >= 1
+             and self.plan_spread >= 0, "batch_size, buffer_size, delta_steps must be positive, "
+             "plan_spread non-negative"),
+            (self.lr > 0 and 0 <= self.tau <= 1, f"need lr > 0 and tau in [0, 1], got {self.lr}, {self.tau}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"Config: {message}")
 
 
 # ---- goals (Sec. 4.1) ---------------------------------------------------------------
@@ -101,16 +129,15 @@ def reached(s, g, delta):
 # ---- the agent (Algorithm 1, update step) -----------------------------------------
 
 class TDNet:
-    """An online network, its slowly-updated target copy and the online network's Adam."""
+    """An online network and its slowly-updated target copy."""
 
-    def __init__(self, sizes, rng, lr):
+    def __init__(self, sizes, rng):
         self.online = MLP(sizes, rng)
         self.target = self.online.copy()
-        self.opt = Adam([self.online.flat], lr=lr)  # one flat array: a few large NumPy ops
 
-    def step(self, out, cache, a, y, weight=None):
-        """One Adam step on mean_i w_i (y_i - net(x_i)[a_i])^2, given the forward pass
-        (out, cache) of the batch x; returns the loss."""
+    def loss_grad(self, out, cache, a, y, weight=None):
+        """The loss mean_i w_i (y_i - net(x_i)[a_i])^2 and its gradient (into
+        `online.grad`), given the forward pass (out, cache) of the batch x."""
         B = len(a)
         rows = np.arange(B)
         err = out[rows, a] - y
@@ -118,7 +145,6 @@ class TDNet:
         dy = np.zeros_like(out)
         dy[rows, a] = (2.0 / B) * w * err
         self.online.backward(cache, dy)
-        self.opt.step([self.online.grad])
         return float(np.mean(w * np.square(err)))
 
 
@@ -142,12 +168,20 @@ class Agent:
         self.cfg, self.state_dim, self.n_actions = cfg, state_dim, n_actions
         self.goal_conditioned = goal_conditioned
         sizes = (2 * state_dim, *cfg.hidden, n_actions)
-        self.Q = TDNet(sizes, rng, cfg.lr)
-        self.R = TDNet(sizes, rng, cfg.lr) if goal_conditioned else None
+        self.Q = TDNet(sizes, rng)
+        self.R = TDNet(sizes, rng) if goal_conditioned else None
+        nets = [self.Q] if self.R is None else [self.Q, self.R]
+        # One flat array for Q and R (and one for Q' and R'): one Adam step and one Polyak
+        # update per TD update serve both networks; Adam is elementwise, so this is exact.
+        self.params, grad = mlp.join([net.online for net in nets])
+        self.target_params, _ = mlp.join([net.target for net in nets])
+        self.opt = Adam([self.params], lr=cfg.lr)
+        self._grads = [grad]
 
     def q_values(self, s, g):
         """Q(s, ., g) for a batch (or one) of states and goals."""
-        return self.Q.online(np.concatenate(np.broadcast_arrays(*np.atleast_2d(s, g)), axis=-1))
+        s, g = np.broadcast_arrays(*np.atleast_2d(s, g))
+        return self.Q.online(np.concatenate([s, g], axis=-1))
 
     def act(self, s, g, rng=None, epsilon=0.0):
         """pi_g(s) = argmax_a Q(s, a, g); with probability epsilon a uniform action."""
@@ -167,27 +201,32 @@ class Agent:
         s, a, s2 = batch["s"], batch["a"], batch["s2"]
         g = batch["g"] if self.goal_conditioned else np.zeros_like(s)
         B = len(a)
+        # (s, g) and (s', g) in one forward pass of 2B rows: the update is bound by the
+        # number of NumPy calls, not by arithmetic.
         x_both = np.concatenate([np.concatenate([s, g], 1), np.concatenate([s2, g], 1)])
         if self.goal_conditioned:
             reward, done = batch["r_g"], batch["terminated"] | (batch["r_g"] == 1)
         else:
             reward, done = batch["r"], batch["terminated"]
-        not_done = cfg.gamma * (1.0 - done.astype(np.float32))
+        discount = cfg.gamma * (1.0 - done.astype(np.float32))  # gamma (1 - d)
 
         q_both, q_cache = self.Q.online.forward(x_both)
         q, q_next = q_both[:B], q_both[B:]
         q_next_target = self.Q.target(x_both[B:])
         a_next = np.argmax(q_next if cfg.clipped else q_next_target, axis=1)
-        y_q = reward + not_done * bootstrap(q_next, q_next_target, a_next, cfg.clipped)
-        losses = {"loss_q": self.Q.step(q, [c[:B] for c in q_cache], a, y_q)}
+        y_q = reward + discount * bootstrap(q_next, q_next_target, a_next, cfg.clipped)
+        losses = {"loss_q": self.Q.loss_grad(q, [c[:B] for c in q_cache], a, y_q)}
         if self.R is not None:
             r_both, r_cache = self.R.online.forward(x_both)
             r_next_target = self.R.target(x_both[B:])
-            y_r = batch["r"] + not_done * bootstrap(r_both[B:], r_next_target, a_next, cfg.clipped)
+            y_r = batch["r"] + discount * bootstrap(r_both[B:], r_next_target, a_next, cfg.clipped)
             on_policy = (a == np.argmax(q, axis=1)).astype(np.float32)
-            losses["loss_r"] = self.R.step(r_both[:B], [c[:B] for c in r_cache], a, y_r, on_policy)
-        for net in (n for n in (self.Q, self.R) if n is not None):
-            polyak(net.target, net.online, cfg.tau)
+            losses["loss_r"] = self.R.loss_grad(r_both[:B], [c[:B] for c in r_cache], a, y_r,
+                                                on_policy)
+        if not all(np.isfinite(loss) for loss in losses.values()):
+            raise FloatingPointError(f"the TD loss diverged ({', '.join(f'{k} {v:.3g}' for k, v in losses.items())})")
+        self.opt.step(self._grads)
+        polyak(self.target_params, self.params, cfg.tau)
         return losses
 
     def save(self, path, **arrays):
@@ -231,20 +270,27 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, sta
     else:
         s = start
     g = choose_goal(s, buffer, delta, rng, cfg)
+    reach = lambda s_, g_: reached(s_, g_, delta)
     states, actions, rewards, terminals = [s], [], [], []
     while True:
         a = agent.act(s, g, rng, cfg.epsilon)
         s, r, terminated, truncated, _ = env.step(a)
         s = np.asarray(s, np.float32)
-        states.append(s), actions.append(a), rewards.append(r), terminals.append(terminated)
+        states.append(s)
+        actions.append(a)
+        rewards.append(r)
+        terminals.append(terminated)
         if learn and len(buffer) >= cfg.batch_size:
-            agent.update(buffer.sample(cfg.batch_size, rng))
+            batch = buffer.sample(cfg.batch_size, rng)
+            if cfg.random_goal_p > 0:
+                random_goals(batch, buffer, cfg.random_goal_p, rng, reach)
+            agent.update(batch)
         hit = bool(reached(s, g, delta))
         ended = terminated or truncated
         if hit or ended or (max_steps is not None and len(actions) >= max_steps):
             break
-    store_episode(buffer, states, actions, rewards, terminals, g, cfg.her_k, rng,
-                  lambda s_, g_: reached(s_, g_, delta), cfg.her_p_keep)
+    store_episode(buffer, states, actions, rewards, terminals, g, cfg.her_k, rng, reach,
+                  cfg.her_p_keep)
     return len(actions), hit, (s if cfg.goal_chain and hit and not ended else None)
 
 
@@ -300,3 +346,43 @@ def dqn_evaluate(env, agent, rng, episodes):
             total += r
             done = terminated or truncated
     return total / episodes
+
+
+# ---- beyond the paper: are the distances right where the planner looks? -------------
+
+CALIBRATION_K = (1, 2, 5, 10, 20, 40, 80, 160)
+
+
+def distance_calibration(agent, buffer, rng, pairs_per_k=128, far=40, short=20):
+    """How well V_g(s) = E[gamma^T] predicts the steps between stored states: for pairs
+    (s_i, s_j) k steps apart on one stored trajectory (`trajectory_pairs`, k in
+    CALIBRATION_K), the predicted distance d = log V_{s_j}(s_i) / log gamma, V clipped to
+    [tiny, gamma] as the planner clips it. Returns
+      calib_rank         Spearman's rank correlation of d with k (0 if d is constant),
+      calib_false_short  the share of pairs at least `far` steps apart with d <= `short`,
+      calib_d_k<k>       the median d of the pairs k steps apart (where there are any).
+    k along a trajectory bounds the shortest distance from above, so a "false short"
+    pair may have a real shortcut; on the planner's pairs it is the error that matters,
+    an edge trusted that pi_g cannot take."""
+    pairs = {k: trajectory_pairs(buffer, k, pairs_per_k, rng) for k in CALIBRATION_K}
+    pairs = {k: ij for k, ij in pairs.items() if len(ij)}
+    if not pairs:
+        return {}
+    ij = np.concatenate(list(pairs.values()))
+    k = np.concatenate([np.full(len(v), k) for k, v in pairs.items()])
+    V = np.max(agent.q_values(buffer.s[ij[:, 0]], buffer.s[ij[:, 1]]), axis=1)
+    gamma = agent.cfg.gamma
+    d = np.log(np.clip(V.astype(np.float64), np.finfo(np.float32).tiny, gamma)) / np.log(gamma)
+    out = {f"calib_d_k{key}": float(np.median(d[k == key])) for key in pairs}
+    if len(pairs) > 1:  # a constant d ranks nothing: correlation 0
+        out["calib_rank"] = float(np.corrcoef(_ranks(d), _ranks(k))[0, 1]) if np.ptp(d) > 0 else 0.0
+    if np.any(k >= far):
+        out["calib_false_short"] = float(np.mean(d[k >= far] <= short))
+    return out
+
+
+def _ranks(x):
+    """Ranks 1..n of x, ties given their average rank (as Spearman's correlation needs)."""
+    values, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    first = np.cumsum(counts) - counts  # the rank - 1 of each distinct value's first copy
+    return (first + (counts + 1) / 2.0)[inverse]

@@ -10,6 +10,8 @@ All parameters of a network live in one flat array (`net.flat`); `net.params` ar
 views `[W1, b1, W2, b2, ...]` into it, `W` shaped `(fan_in, fan_out)`. The gradients
 live likewise in `net.grad`. Adam and the Polyak update then run on one array each.
 """
+import math
+
 import numpy as np
 
 
@@ -29,9 +31,10 @@ class MLP:
             bound = 1.0 / np.sqrt(self.sizes[k // 2])
             p[...] = rng.uniform(-bound, bound, size=p.shape)
 
-    def _bind(self, flat, shapes):
-        """Make `params` and `grads` views of the flat arrays `flat` and `grad`."""
-        self.flat, self.grad = flat, np.zeros_like(flat)
+    def _bind(self, flat, shapes, grad=None):
+        """Make `params` and `grads` views of the flat arrays `flat` and `grad` (new zeros
+        if None)."""
+        self.flat, self.grad = flat, (np.zeros_like(flat) if grad is None else grad)
         self.params, self.grads, offset = [], [], 0
         for shape in shapes:
             n = int(np.prod(shape))
@@ -51,14 +54,14 @@ class MLP:
         """Output and cache: the cache holds the input of every layer (post-ReLU)."""
         h = np.asarray(x, self.dtype)
         cache = [h]
-        last = len(self.params) - 2
-        for k in range(0, len(self.params), 2):
-            h = h @ self.params[k]
-            h += self.params[k + 1]
-            if k < last:
-                np.maximum(h, 0, out=h)
-                cache.append(h)
-        return h, cache
+        layers = list(zip(self.params[0::2], self.params[1::2]))
+        for W, b in layers[:-1]:
+            h = h @ W
+            h += b                       # h = relu(h W + b), in place on the new h W
+            np.maximum(h, 0, out=h)
+            cache.append(h)
+        W, b = layers[-1]
+        return h @ W + b, cache
 
     def backward(self, cache, dy, input_grad=False):
         """Gradients of sum(y * dy) for the batch in `cache`, aligned with `params`.
@@ -69,10 +72,10 @@ class MLP:
         """
         dh = np.asarray(dy, self.dtype)
         for layer in range(len(cache) - 1, -1, -1):
-            h = cache[layer]
-            W = self.params[2 * layer]
-            np.matmul(h.T, dh, out=self.grads[2 * layer])
-            np.sum(dh, axis=0, out=self.grads[2 * layer + 1])
+            h, W = cache[layer], self.params[2 * layer]
+            dW, db = self.grads[2 * layer], self.grads[2 * layer + 1]
+            np.matmul(h.T, dh, out=dW)   # dW_l = h_{l-1}^T dh_l, into the flat gradient
+            np.sum(dh, axis=0, out=db)   # db_l = sum_rows dh_l
             if layer > 0 or input_grad:
                 dh = dh @ W.T
                 if layer > 0:
@@ -87,24 +90,33 @@ class MLP:
         return other
 
 
+def join(nets):
+    """Rebind the parameters and gradients of `nets` as views into one new flat array
+    each, returned as (flat, grad); the values are kept. One Adam step and one Polyak
+    update then serve all of them (the agent's Q and R), as a few large NumPy operations."""
+    flat = np.concatenate([net.flat for net in nets])
+    grad = np.zeros_like(flat)
+    offset = 0
+    for net in nets:
+        n = net.flat.size
+        net._bind(flat[offset:offset + n], [p.shape for p in net.params], grad[offset:offset + n])
+        offset += n
+    return flat, grad
+
+
 def polyak(target, source, tau):
-    """theta' <- tau * theta + (1 - tau) * theta', in place on `target`."""
-    target.flat *= 1.0 - tau
-    target.flat += tau * source.flat
+    """theta' <- tau * theta + (1 - tau) * theta', in place on the flat array `target`."""
+    target *= 1.0 - tau
+    target += tau * source
 
 
 class Adam:
-    """Adam exactly as torch.optim.Adam (no weight decay, no amsgrad):
+    """Adam exactly as torch.optim.Adam (no weight decay, no amsgrad), on flat arrays:
 
-    m <- b1 m + (1 - b1) g,  v <- b2 v + (1 - b2) g^2,
-    p <- p - (lr / (1 - b1^t)) m / (sqrt(v) / sqrt(1 - b2^t) + eps).
+    m <- b1 m + (1 - b1) g,   v <- b2 v + (1 - b2) g^2,
+    m_hat = m / (1 - b1^t),   v_hat = v / (1 - b2^t),   p <- p - lr m_hat / (sqrt(v_hat) + eps),
 
-    The moments of parameters whose gradient stays zero (dead ReLU units) decay
-    geometrically into float32 subnormals, which the CPU processes about 100 times more
-    slowly. Every `flush_every` steps, moments below the smallest normal float are set
-    to zero. A moment that small moves its parameter by at most lr * 1.2e-38 / eps
-    (about 1e-33) and changes sqrt(v) + eps by a relative 1e-11: no result changes
-    beyond float32 resolution.
+    computed as torch does, p -= (lr / (1 - b1^t)) m / (sqrt(v) / sqrt(1 - b2^t) + eps).
     """
 
     def __init__(self, params, lr=1e-3, betas=(0.9, 0.999), eps=1e-8, flush_every=100):
@@ -112,27 +124,35 @@ class Adam:
         self.lr, (self.b1, self.b2), self.eps = lr, betas, eps
         self.m = [np.zeros_like(p) for p in self.params]
         self.v = [np.zeros_like(p) for p in self.params]
-        self._tmp = [np.empty_like(p) for p in self.params]
+        self._tmp = [np.empty_like(p) for p in self.params]  # scratch: no allocation per step
         self.t, self.flush_every = 0, flush_every
 
     def step(self, grads):
         self.t += 1
-        step_size = self.lr / (1.0 - self.b1 ** self.t)
-        sqrt_c2 = np.sqrt(1.0 - self.b2 ** self.t)
+        lr_hat = self.lr / (1.0 - self.b1 ** self.t)        # lr m_hat = lr_hat m
+        sqrt_c2 = math.sqrt(1.0 - self.b2 ** self.t)        # sqrt(v_hat) = sqrt(v) / sqrt_c2
         for p, g, m, v, tmp in zip(self.params, grads, self.m, self.v, self._tmp):
             m *= self.b1
-            m += np.multiply(g, 1.0 - self.b1, out=tmp)
+            m += np.multiply(g, 1.0 - self.b1, out=tmp)               # m <- b1 m + (1 - b1) g
             v *= self.b2
-            v += np.multiply(np.square(g, out=tmp), 1.0 - self.b2, out=tmp)
+            v += np.multiply(np.square(g, out=tmp), 1.0 - self.b2, out=tmp)  # v <- b2 v + (1 - b2) g^2
             if self.flush_every and self.t % self.flush_every == 0:
-                for moment in (m, v):
-                    np.copyto(moment, 0, where=np.abs(moment, out=tmp) < np.finfo(p.dtype).tiny)
-            np.sqrt(v, out=tmp)
-            tmp /= sqrt_c2
-            tmp += self.eps
-            np.divide(m, tmp, out=tmp)
-            tmp *= step_size
-            p -= tmp
+                _flush_subnormals((m, v), tmp)
+            denominator = np.sqrt(v, out=tmp)
+            denominator /= sqrt_c2      # a Python float: float32 arrays stay float32 (NEP 50)
+            denominator += self.eps                                      # sqrt(v_hat) + eps
+            p -= np.multiply(np.divide(m, denominator, out=tmp), lr_hat, out=tmp)
+
+
+def _flush_subnormals(arrays, tmp):
+    """Set entries below the smallest normal float to zero, in place. The moments of
+    parameters whose gradient stays zero (dead ReLU units) decay geometrically into
+    float32 subnormals, which the CPU processes about 100 times more slowly. A moment that
+    small moves its parameter by at most lr * 1.2e-38 / eps (about 1e-33) and changes
+    sqrt(v) + eps by a relative 1e-11: no result changes beyond float32 resolution."""
+    for x in arrays:
+        np.copyto(x, 0, where=np.abs(x, out=tmp) < np.finfo(x.dtype).tiny)
+
 
 def _npz(path):
     path = str(path)

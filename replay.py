@@ -71,11 +71,13 @@ def her_goals(states, goal, K, rng, p_keep=0.5):
 
     for each t < T, with probability `p_keep` (0.5) g_t = g (the episode's goal),
     else g_t = s_{t'} with t' ~ Unif[t+1, min(t+K, T)] (a future state of the same
-    episode, at most K steps ahead). Returns `(goals, source)`, `source[t]` being t'
-    or -1 where the real goal was kept.
+    episode, at most K steps ahead; K = None: any future state of the episode, HER's
+    "future" strategy). Returns `(goals, source)`, `source[t]` being t' or -1 where the
+    real goal was kept.
     """
     states = np.asarray(states)
     T = len(states) - 1
+    K = T if K is None else K
     if T < 1 or K < 1:
         raise ValueError(f"need an episode of at least one step and K >= 1, got T={T}, K={K}")
     t = np.arange(T)
@@ -97,6 +99,51 @@ def store_episode(buffer, states, actions, rewards, terminated, goal, K, rng, re
     goals, _ = her_goals(states, goal, K, rng, p_keep)
     r_g = reached(states[1:], goals).astype(buffer.r_g.dtype)
     buffer.add(states[:-1], actions, rewards, r_g, states[1:], goals, terminated)
+
+
+def random_goals(batch, buffer, p, rng, reached):
+    """Beyond the paper: replace each goal of a minibatch, with probability p, by a state
+    drawn uniformly from the replay buffer, and recompute r_g = 1[s' reached g] for it
+    (HER's "random" strategy; SoRB trains with 20%). The planner asks Q and R about pairs
+    of such states; most of them are far apart, so these are the negatives that local
+    goals never give, with the ordinary bootstrapped target. In place on `batch`."""
+    swap = np.flatnonzero(rng.random(len(batch["a"])) < p)
+    if len(swap):
+        g = buffer.s[rng.integers(0, buffer.size, size=len(swap))]
+        batch["g"][swap] = g
+        batch["r_g"][swap] = reached(batch["s2"][swap], g)
+    return batch
+
+
+def trajectory_pairs(buffer, k, n, rng):
+    """Up to n index pairs (i, j) of stored transitions whose states lie exactly k steps
+    apart on one trajectory: s_j was reached from s_i by the k stored actions between
+    them. Consecutive stored transitions belong to one trajectory where the s' of the
+    first is the s of the second (goal episodes are stored whole, and a chained goal
+    episode starts where the last one ended); a reset breaks the trajectory."""
+    order = (buffer.next - buffer.size + np.arange(buffer.size)) % buffer.capacity
+    linked = np.all(buffer.s2[order[:-1]] == buffer.s[order[1:]], axis=1)
+    trajectory = np.concatenate([[0], np.cumsum(~linked)])
+    starts = np.flatnonzero(trajectory[:-k] == trajectory[k:]) if 0 < k < buffer.size else []
+    if len(starts) == 0:
+        return np.empty((0, 2), np.int64)
+    pick = rng.choice(starts, size=min(n, len(starts)), replace=False)
+    return np.stack([order[pick], order[pick + k]], axis=1)
+
+
+def farthest_points(points, n, scale, rng):
+    """n of `points` spread out by farthest-point sampling (SGM's waypoint selection):
+    start from a random one, then add, one at a time, the point farthest (in units of
+    `scale`) from all those chosen so far; a greedy 2-approximation of the k-center cover.
+    Rare states, e.g. near MountainCar's flag, are kept where uniform sampling misses them."""
+    x = np.asarray(points, np.float64) / scale
+    n = min(n, len(x))
+    chosen = [int(rng.integers(len(x)))]
+    dist = np.sum((x - x[chosen[0]]) ** 2, axis=1)
+    for _ in range(n - 1):  # sequential by nature: each choice depends on the last
+        chosen.append(int(np.argmax(dist)))
+        np.minimum(dist, np.sum((x - x[chosen[-1]]) ** 2, axis=1), out=dist)
+    return np.asarray(points)[chosen]
 
 
 def knn_density(points, reference, k, scale):

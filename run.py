@@ -33,7 +33,7 @@ import numpy as np
 
 ENVS = {"cartpole": "CartPole-v1", "mountaincar": "MountainCar-v0"}
 METRICS = ("gc_return", "external_return", "gc_value_true", "gc_value_est",
-           "ext_value_true", "ext_value_est")
+           "ext_value_true", "ext_value_est", "calib_rank")
 
 
 @dataclass
@@ -53,6 +53,9 @@ class Settings:
     ablation: bool = False       # also evaluate every planner of PLANNERS on the same agent
     goals: str = "local"         # goal selection: "local" (the paper), "frontier", "mixed"
     chain: bool = False          # goal chaining without reset (beyond the paper)
+    her_window: int = 10         # HER's K for `planner`; 0: the whole goal episode
+    random_goals: float = 0.0    # share of `planner`'s minibatch goals drawn from the buffer
+    spread: int = 0              # `planner`'s W by farthest-point sampling from this many states
 
 
 PRESETS = {
@@ -82,10 +85,16 @@ def _send(kind, **message):
 
 # ---- one seed ------------------------------------------------------------------------
 
+def beyond_paper(s):
+    """Whether `planner` trains or plans differently from the paper under the settings s."""
+    return (s.goals != "local" or s.chain or s.her_window != 10 or s.random_goals > 0
+            or s.spread > 0)
+
+
 def methods_of(s):
     """The methods trained under the settings s (Sec. 4.2, and Sec. 4.3 with --bias); with
-    goal options beyond the paper also `planner_paper`, the agent with the paper's goals."""
-    beyond = s.goals != "local" or s.chain
+    options beyond the paper also `planner_paper`, the paper's exact setting."""
+    beyond = beyond_paper(s)
     return (["planner", "dqn"] + (["planner_noclip"] if s.bias else [])
             + (["planner_paper"] if beyond else []))
 
@@ -119,12 +128,16 @@ def planner_config(cfg, name):
 
 
 def make_config(s, method):
-    """The gcplan.Config that `method` trains with under the settings s."""
+    """The gcplan.Config that `method` trains with under the settings s: `planner_paper`
+    is the paper's exact setting (its goals, HER window, waypoints and planner)."""
     from gcplan import Config
-    paper_goals, clipped = method == "planner_paper", method != "planner_noclip"
+    if method == "planner_paper":
+        return Config(hidden=tuple(s.hidden), **PLANNERS["paper"])
+    clipped = method != "planner_noclip"
     planner = {**PLANNERS[s.planner], **({} if clipped else {"plan_pessimistic": False})}
-    return Config(hidden=tuple(s.hidden), clipped=clipped, **planner,
-                  goals="local" if paper_goals else s.goals, goal_chain=s.chain and not paper_goals)
+    return Config(hidden=tuple(s.hidden), clipped=clipped, **planner, goals=s.goals,
+                  goal_chain=s.chain, her_k=s.her_window or None, random_goal_p=s.random_goals,
+                  plan_spread=s.spread)
 
 
 def train_method(method, s, seed, delta, out):
@@ -175,8 +188,9 @@ def train_method(method, s, seed, delta, out):
 def evaluate(method, agent, buffer, env, delta, s, rng):
     """The evaluation of Sec. 4: returns ({method: metrics}, waypoints or None); with
     --ablation also a `planner:<variant>` entry for every planner of PLANNERS."""
-    from gcplan import dqn_evaluate, gc_evaluate
+    from gcplan import distance_calibration, dqn_evaluate, gc_evaluate
     from planner import pair_values
+    from replay import farthest_points
 
     # Exploration (Sec. 5): how many training episodes ended in a terminal state
     # (MountainCar's flag, CartPole's fallen pole); the buffer holds min(buffer_size,
@@ -186,7 +200,11 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
         return {method: {"external_return": dqn_evaluate(env, agent, rng, s.plan_episodes),
                          "train_terminations": terminations}}, None
     gc_true, gc_est = gc_evaluate(env, agent, delta, rng, s.gc_episodes)
-    waypoints = buffer.sample_states(s.waypoints, rng)
+    if agent.cfg.plan_spread:  # beyond the paper: W spread out over the visited states
+        pool = buffer.sample_states(max(agent.cfg.plan_spread, s.waypoints), rng)
+        waypoints = farthest_points(pool, s.waypoints, delta, rng)
+    else:
+        waypoints = buffer.sample_states(s.waypoints, rng)
     seeds = [int(x) for x in rng.integers(2**31, size=s.plan_episodes)]
     t = time.perf_counter()
     preplanned = pair_values(agent, waypoints, waypoints, targets=agent.cfg.clipped)
@@ -205,7 +223,8 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
                                       env, seeds)
         results[name]["plan_seconds"] += preplan_s
     results[method].update(gc_return=gc_true, gc_value_true=gc_true, gc_value_est=gc_est,
-                           train_terminations=terminations)
+                           train_terminations=terminations,
+                           **distance_calibration(agent, buffer, np.random.default_rng(rng.integers(2**63))))
     return results, waypoints
 
 
@@ -363,6 +382,12 @@ def parse_settings(argv):
                    help="goal selection (default: local, the paper's)")
     p.add_argument("--chain", action="store_true", default=None,
                    help="after reaching a goal, go on from there instead of resetting")
+    p.add_argument("--her-window", type=int, help="HER's K for `planner` (paper's setting: 10); "
+                   "0: the whole goal episode")
+    p.add_argument("--random-goals", type=float,
+                   help="share of `planner`'s minibatch goals drawn uniformly from the buffer")
+    p.add_argument("--spread", type=int, help="`planner`'s waypoints by farthest-point sampling "
+                   "from this many buffer states (0: uniform, the paper)")
     p.add_argument("--quick", action="store_true", help="a tiny run of the same code path")
     p.add_argument("--out", help="output folder (default runs/<env>/<timestamp>)")
     a = p.parse_args(argv)
@@ -378,6 +403,9 @@ def parse_settings(argv):
     for name in ("steps", "eval_every", "seeds", "waypoints", "plan_episodes", "gc_episodes"):
         if getattr(s, name) < 1:
             raise SystemExit(_fail(f"--{name.replace('_', '-')} must be positive, got {getattr(s, name)}"))
+    if s.her_window < 0 or s.spread < 0 or not 0 <= s.random_goals <= 1:
+        raise SystemExit(_fail("--her-window and --spread must not be negative, "
+                               "--random-goals must lie in [0, 1]"))
     if s.jobs < 0:
         raise SystemExit(_fail(f"--jobs must not be negative, got {s.jobs}"))
     if s.eval_every > s.steps:

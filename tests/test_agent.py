@@ -263,9 +263,8 @@ def test_update_gradient_step_and_polyak(clipped):
     g_r = fd_grad(agent.R.online, exp["x"], batch["a"], exp["y_r"], exp["mask"])
     before = {k: (td.online.flat.astype(np.float64), td.target.flat.astype(np.float64))
               for k, td in (("Q", agent.Q), ("R", agent.R))}
-    for td in (agent.Q, agent.R):
-        for v in td.opt.v:
-            v[...] = 1.0
+    for v in agent.opt.v:
+        v[...] = 1.0
 
     agent.update(batch)
 
@@ -559,3 +558,46 @@ def test_goal_chaining_continues_only_from_reached_goals(chain):
         start = nxt
     if chain:  # both kinds of ending happened
         assert any(e[1] for e in ends) and any(e[0] for e in ends)
+
+
+def test_update_refuses_a_diverged_loss_and_leaves_the_networks_alone():
+    """A NaN state makes the loss NaN: the update raises instead of writing NaN into
+    every weight and into Adam's moments for good."""
+    agent = make_agent(True, 5)
+    batch = make_batch(agent, 5)
+    batch["s"][3, 0] = np.nan
+    params, targets = agent.params.copy(), agent.target_params.copy()
+    with pytest.raises(FloatingPointError, match="diverged"):
+        agent.update(batch)
+    np.testing.assert_array_equal(agent.params, params)
+    np.testing.assert_array_equal(agent.target_params, targets)
+    assert np.all(agent.opt.m[0] == 0) and agent.opt.t == 0
+
+
+@pytest.mark.parametrize("field, value", [
+    ("goals", "fronteir"), ("gamma", 1.0), ("gamma", 0.0), ("plan_max_segment", 0),
+    ("plan_solver", "exact"), ("her_k", 0), ("random_goal_p", 1.5), ("epsilon", -0.1),
+    ("batch_size", 0), ("plan_spread", -1), ("lr", 0.0)])
+def test_config_refuses_values_that_would_silently_mean_something_else(field, value):
+    with pytest.raises(ValueError, match=field.split("_")[0]):
+        Config(**{field: value})
+
+
+def test_distance_calibration_of_a_perfect_and_a_constant_distance():
+    """On a chain trajectory s_t = t: a Q that predicts V = gamma^k for states k apart has
+    rank correlation 1 and no false-short pair; one that predicts V = gamma everywhere
+    calls every far pair short."""
+    gamma = 0.99
+    agent = Agent(1, 2, Config(hidden=(4,), gamma=gamma), np.random.default_rng(0))
+    buf = ReplayBuffer(400, 1)
+    s = np.arange(401, dtype=np.float32)[:, None]
+    buf.add(s[:-1], np.zeros(400, int), np.ones(400), np.zeros(400), s[1:], s[1:], np.zeros(400, bool))
+    agent.q_values = lambda x, g: np.repeat(gamma ** np.abs(g - x), 2, axis=1)
+    exact = gcplan.distance_calibration(agent, buf, np.random.default_rng(1), pairs_per_k=20)
+    assert exact["calib_rank"] == pytest.approx(1.0) and exact["calib_false_short"] == 0.0
+    for k in gcplan.CALIBRATION_K:
+        assert exact[f"calib_d_k{k}"] == pytest.approx(k, rel=1e-4)
+    agent.q_values = lambda x, g: np.full((len(x), 2), gamma)
+    constant = gcplan.distance_calibration(agent, buf, np.random.default_rng(1), pairs_per_k=20)
+    assert constant["calib_false_short"] == 1.0 and constant["calib_d_k160"] == pytest.approx(1.0)
+    assert constant["calib_rank"] == 0.0

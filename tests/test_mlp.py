@@ -4,7 +4,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from mlp import MLP, Adam, load, polyak, save
+from mlp import MLP, Adam, join, load, polyak, save
 
 
 # ---- helpers -------------------------------------------------------------------------
@@ -241,7 +241,7 @@ def test_polyak_formula(tau, seed):
     target = MLP((3, 4, 2), rng, dtype=np.float64)
     source = MLP((3, 4, 2), rng, dtype=np.float64)
     t0, s0 = target.flat.copy(), source.flat.copy()
-    polyak(target, source, tau)
+    polyak(target.flat, source.flat, tau)
     np.testing.assert_allclose(target.flat, tau * s0 + (1 - tau) * t0, rtol=1e-14, atol=1e-15)
     np.testing.assert_array_equal(source.flat, s0)
     # the params views follow
@@ -252,13 +252,13 @@ def test_polyak_extremes_and_float32():
     rng = np.random.default_rng(0)
     a, b = MLP((2, 5, 3), rng), MLP((2, 5, 3), rng)
     a0 = a.flat.copy()
-    polyak(a, b, 0.0)
+    polyak(a.flat, b.flat, 0.0)
     np.testing.assert_array_equal(a.flat, a0)
-    polyak(a, b, 1.0)
+    polyak(a.flat, b.flat, 1.0)
     np.testing.assert_array_equal(a.flat, b.flat)
     c = MLP((2, 5, 3), rng)
     c0 = c.flat.astype(np.float64)
-    polyak(c, b, 5e-3)
+    polyak(c.flat, b.flat, 5e-3)
     assert c.flat.dtype == np.float32
     np.testing.assert_allclose(c.flat, 5e-3 * b.flat.astype(np.float64) + (1 - 5e-3) * c0,
                                rtol=1e-6, atol=1e-7)
@@ -350,3 +350,28 @@ def test_adam_flush_of_subnormal_moments_changes_no_result():
         for moment in (m, v):
             assert not np.any((moment != 0) & (np.abs(moment) < tiny))
         np.testing.assert_allclose(p, runs[0][0], rtol=np.finfo(np.float32).eps, atol=0)
+
+
+def test_join_keeps_values_and_one_adam_step_equals_one_per_network():
+    """join rebinds several networks into one flat array (and one gradient array) without
+    changing a value; Adam and Polyak are elementwise, so one step on the joined arrays is
+    bit for bit the step each network's own Adam would take."""
+    rng = np.random.default_rng(4)
+    nets = [MLP((3, 5, 2), rng), MLP((3, 4, 4, 2), rng)]
+    alone = [net.copy() for net in nets]
+    flat, grad = join(nets)
+    np.testing.assert_array_equal(flat, np.concatenate([a.flat for a in alone]))
+    x = rng.normal(size=(6, 3)).astype(np.float32)
+    opts = [Adam([a.flat]) for a in alone]
+    joined = Adam([flat])
+    for _ in range(3):
+        for net, a, opt in zip(nets, alone, opts):
+            dy = rng.normal(size=(6, 2)).astype(np.float32)
+            net.backward(net.forward(x)[1], dy)
+            a.backward(a.forward(x)[1], dy)
+            opt.step([a.grad])
+        joined.step([grad])
+    for net, a in zip(nets, alone):
+        np.testing.assert_array_equal(net.flat, a.flat)
+        np.testing.assert_array_equal(net(x), a(x))
+        assert np.shares_memory(net.flat, flat) and np.shares_memory(net.params[0], flat)

@@ -5,7 +5,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gcplan import reached
-from replay import ReplayBuffer, her_goals, knn_density, store_episode
+from replay import (ReplayBuffer, farthest_points, her_goals, knn_density, random_goals, store_episode,
+                    trajectory_pairs)
 
 
 # ---- ring buffer ---------------------------------------------------------------------------
@@ -335,3 +336,86 @@ def test_knn_density_is_invariant_to_rescaling_by_the_scale(seed, d, k, scale):
     per_component = scale * np.linspace(1, 2, d)
     np.testing.assert_allclose(knn_density(pts * per_component, ref * per_component, k, per_component),
                                knn_density(pts, ref, k, 1.0), rtol=1e-6)
+
+
+@settings(deadline=None, max_examples=40)
+@given(T=st.integers(1, 40), seed=st.integers(0, 2**32 - 1))
+def test_her_whole_episode_window_is_the_window_of_length_T(T, seed):
+    """K = None relabels over the whole episode: the same draws as K = T, and every future
+    state of the episode is a possible goal."""
+    states = np.arange(T + 1, dtype=np.float32)[:, None]
+    whole, src_whole = her_goals(states, [-1.0], None, np.random.default_rng(seed), p_keep=0.0)
+    full, src_full = her_goals(states, [-1.0], T, np.random.default_rng(seed), p_keep=0.0)
+    np.testing.assert_array_equal(src_whole, src_full)
+    np.testing.assert_array_equal(whole, full)
+    t = np.arange(T)
+    assert np.all((src_whole > t) & (src_whole <= T))
+    if T >= 3:  # t = 0 reaches past any window of 1: over many draws its goal is sometimes s_T
+        firsts = [her_goals(states, [-1.0], None, np.random.default_rng([seed, i]), 0.0)[1][0]
+                  for i in range(200)]
+        assert max(firsts) == T
+
+
+@settings(deadline=None, max_examples=30)
+@given(p=st.sampled_from([0.0, 0.25, 1.0]), seed=st.integers(0, 2**32 - 1))
+def test_random_goals_swap_goals_for_stored_states_and_relabel(p, seed):
+    """With probability p a goal becomes a uniformly drawn stored state, with r_g
+    recomputed by the reach test; every other field, and every goal not drawn, is kept."""
+    rng = np.random.default_rng(seed)
+    buf = ReplayBuffer(500, 2)
+    n = 300
+    s = rng.normal(size=(n, 2)).astype(np.float32)
+    buf.add(s, np.zeros(n, int), np.ones(n), np.zeros(n), s + 0.1, np.full((n, 2), 9.0), np.zeros(n, bool))
+    batch = buf.sample(256, rng)
+    before = {k: v.copy() for k, v in batch.items()}
+    delta = np.array([0.5, 0.5], np.float32)
+    random_goals(batch, buf, p, rng, lambda s_, g_: reached(s_, g_, delta))
+    swapped = np.any(batch["g"] != before["g"], axis=1)
+    stored = {tuple(x) for x in buf.s[:n]}
+    assert all(tuple(g) in stored for g in batch["g"][swapped])
+    np.testing.assert_array_equal(batch["g"][~swapped], before["g"][~swapped])
+    np.testing.assert_array_equal(batch["r_g"], reached(batch["s2"], batch["g"], delta))
+    for k in ("s", "a", "r", "s2", "terminated"):
+        np.testing.assert_array_equal(batch[k], before[k])
+    if p == 0.0:
+        assert not swapped.any()
+    if p == 1.0:
+        assert swapped.all()  # no stored state equals the original goal (9, 9)
+
+
+def test_trajectory_pairs_are_k_steps_apart_on_one_trajectory_also_across_the_ring():
+    """Three trajectories, the buffer wrapped: a pair is always k stored steps apart on
+    one trajectory (never across a reset), and every such pair can be drawn."""
+    buf = ReplayBuffer(50, 1)
+    trajectories = [np.arange(0, 31), np.arange(100, 121), np.arange(200, 226)]  # 30 + 20 + 25 steps
+    for t in trajectories:
+        s = t.astype(np.float32)[:, None]
+        buf.add(s[:-1], np.zeros(len(t) - 1, int), np.zeros(len(t) - 1), np.zeros(len(t) - 1),
+                s[1:], s[1:], np.zeros(len(t) - 1, bool))
+    assert len(buf) == 50 and buf.next != 0  # the first trajectory was partly overwritten
+    for k in (1, 5, 19, 24):
+        ij = trajectory_pairs(buf, k, 1000, np.random.default_rng(k))
+        a, b = buf.s[ij[:, 0], 0], buf.s[ij[:, 1], 0]
+        assert len(ij) and np.all(b - a == k) and np.all(a // 100 == b // 100)
+        # stored: the last 20 steps of trajectory 2 ... every stored start that has k steps after it
+        stored = {int(x) for x in buf.s[:50, 0]}
+        expected = {x for x in stored if x + k in stored and x // 100 == (x + k) // 100}
+        assert {int(x) for x in a} == expected
+    assert len(trajectory_pairs(buf, 30, 10, np.random.default_rng(0))) == 0
+
+
+def test_farthest_points_cover_the_set_and_keep_an_isolated_point():
+    """Farthest-point sampling keeps a lone far state that uniform sampling of the same
+    size would almost always miss, picks distinct points, and its cover radius is at most
+    twice the best possible (the greedy 2-approximation)."""
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(size=(2000, 2))
+    points = np.vstack([cloud, [[50.0, 50.0]]])
+    chosen = farthest_points(points, 20, np.array([1.0, 1.0]), np.random.default_rng(1))
+    assert len({tuple(p) for p in chosen}) == 20
+    assert any(np.all(p == [50.0, 50.0]) for p in chosen)
+    scale = np.array([2.0, 0.5])
+    chosen = farthest_points(cloud, 30, scale, np.random.default_rng(2))
+    radius = lambda c: np.max(np.min(np.linalg.norm((cloud[:, None] - c[None]) / scale, axis=2), axis=1))
+    best_random = min(radius(cloud[rng.choice(2000, 30, replace=False)]) for _ in range(20))
+    assert radius(chosen) <= best_random
