@@ -56,6 +56,7 @@ class Settings:
     her_window: int = 10         # HER's K for `planner`; 0: the whole goal episode
     random_goals: float = 0.0    # share of `planner`'s minibatch goals drawn from the buffer
     spread: int = 0              # `planner`'s W by farthest-point sampling from this many states
+    oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
 
 
 PRESETS = {
@@ -63,7 +64,7 @@ PRESETS = {
     "mountaincar": dict(steps=100_000, eval_every=10_000, seeds=3),
 }
 QUICK = dict(steps=600, eval_every=300, seeds=2, waypoints=40, plan_episodes=2,
-             gc_episodes=10, hidden=(32, 32))
+             gc_episodes=10, hidden=(32, 32), oracle_goals=0)
 
 PLANNERS = {  # the planner variants of --planner, --ablation and `replan` (Config fields)
     "paper": {},                                           # Eq. 7, iterated, as in the paper
@@ -154,6 +155,10 @@ def train_method(method, s, seed, delta, out):
     agent = Agent(state_dim, env.action_space.n, cfg, rng, goal_conditioned=method != "dqn")
     buffer = ReplayBuffer(min(cfg.buffer_size, s.steps), state_dim)
     rows, latest, step, next_eval, start = [], {}, 0, s.eval_every, None
+    best = None  # the best possible gc return on the paper's goals, a property of the task
+    if method == "planner" and s.env == "cartpole" and s.oracle_goals:
+        best = best_gc_return(eval_env, delta, np.random.default_rng([seed, 4]), s.oracle_goals,
+                              gamma=cfg.gamma, d_range=cfg.goal_d)
     t0 = last_sent = time.time()
     while step < s.steps:
         budget = min(next_eval, s.steps) - step
@@ -168,6 +173,8 @@ def train_method(method, s, seed, delta, out):
             # waypoints are drawn alike, and plan episodes start from the same states.
             results, waypoints = evaluate(method, agent, buffer, eval_env, delta, s,
                                           np.random.default_rng([seed, 3, step]))
+            if best is not None:
+                results[method]["gc_return_best"] = best
             new = [dict(seed=seed, method=name, step=step, metric=m, value=v)
                    for name, metrics in results.items() for m, v in metrics.items()]
             if waypoints is not None:
@@ -247,6 +254,46 @@ def plan_evaluate(agent, cfg, waypoints, reward_range, preplanned, env, seeds):
             "plan_seconds": time.perf_counter() - t}
 
 
+def cartpole_step(env, states, action):
+    """CartPole-v1's dynamics (gymnasium's Euler step, its constants read from `env`) for
+    an (n, 4) float64 batch of states and one action: (next states, terminated)."""
+    u = env.unwrapped
+    x, x_dot, theta, theta_dot = states.T
+    force = u.force_mag if action == 1 else -u.force_mag
+    cos, sin = np.cos(theta), np.sin(theta)
+    temp = (force + u.polemass_length * theta_dot**2 * sin) / u.total_mass
+    theta_acc = (u.gravity * sin - cos * temp) / (u.length * (4.0 / 3.0 - u.masspole * cos**2 / u.total_mass))
+    x_acc = temp - u.polemass_length * theta_acc * cos / u.total_mass
+    nxt = np.stack([x + u.tau * x_dot, x_dot + u.tau * x_acc,
+                    theta + u.tau * theta_dot, theta_dot + u.tau * theta_acc], axis=1)
+    terminated = (np.abs(nxt[:, 0]) > u.x_threshold) | (np.abs(nxt[:, 2]) > u.theta_threshold_radians)
+    return nxt, terminated
+
+
+def best_gc_return(env, delta, rng, goals=200, horizon=20, gamma=0.99, d_range=(1.0, 10.0)):
+    """The best possible goal-conditioned return E[gamma^T] on the paper's goals
+    (g = s_0 + d delta z from reset states, as `gc_evaluate` draws them) on CartPole,
+    which is deterministic: for each goal, an exhaustive search over all 2^horizon
+    open-loop action sequences for the first step T at which g can be reached (0 if
+    it cannot within `horizon` steps, so this is a lower bound of the best return)."""
+    from gcplan import reached, sample_goal
+    total = 0.0
+    for _ in range(goals):
+        s0, _ = env.reset(seed=int(rng.integers(2**31)))
+        g = sample_goal(np.asarray(s0, np.float32), delta, rng, d_range)
+        frontier = np.array(env.unwrapped.state, np.float64)[None]
+        for t in range(1, horizon + 1):  # breadth first: all 2^t action sequences of length t
+            frontier, ended = (np.concatenate(z) for z in zip(*(cartpole_step(env, frontier, a)
+                                                                  for a in (0, 1))))
+            if np.any(reached(frontier.astype(np.float32), g, delta)):
+                total += gamma**t
+                break
+            frontier = frontier[~ended]
+            if len(frontier) == 0:
+                break
+    return total / goals
+
+
 # ---- results: figures and summary ------------------------------------------------------
 
 def read_metrics(path):
@@ -275,7 +322,8 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
     ("gc_return.png", "Goal-conditioned RL (Fig. 1a/1b)", "discounted goal-conditioned return",
      [("planner", "gc_return", "UVFA with TD3 correction"),
       ("planner_noclip", "gc_return", "UVFA without"),
-      ("planner_paper", "gc_return", "UVFA, the paper's goals")]),
+      ("planner_paper", "gc_return", "UVFA, the paper's goals"),
+      ("planner", "gc_return_best", "best possible (exhaustive search, 20 steps)")]),
     ("external_return.png", "Waypoint-based planning (Fig. 1c/1d)",
      "undiscounted external return",
      [("dqn", "external_return", LABELS["dqn"]),
