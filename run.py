@@ -317,12 +317,12 @@ def _curve(per_seed):
 
 LABELS = {"planner": "Waypoint-based planning", "dqn": "Standard RL",
           "planner_noclip": "Waypoint-based planning, no TD3 correction",
-          "planner_paper": "Waypoint-based planning, the paper's goals"}
+          "planner_paper": "Waypoint-based planning, the paper's setting"}
 FIGURES = [  # file, title, y label, [(method, metric, label)]
     ("gc_return.png", "Goal-conditioned RL (Fig. 1a/1b)", "discounted goal-conditioned return",
      [("planner", "gc_return", "UVFA with TD3 correction"),
       ("planner_noclip", "gc_return", "UVFA without"),
-      ("planner_paper", "gc_return", "UVFA, the paper's goals"),
+      ("planner_paper", "gc_return", "UVFA, the paper's setting"),
       ("planner", "gc_return_best", "best possible (exhaustive search, 20 steps)")]),
     ("external_return.png", "Waypoint-based planning (Fig. 1c/1d)",
      "undiscounted external return",
@@ -341,6 +341,9 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
      [("planner", "ext_value_true", "with TD3: true"), ("planner", "ext_value_est", "with TD3: estimated"),
       ("planner_noclip", "ext_value_true", "without: true"),
       ("planner_noclip", "ext_value_est", "without: estimated")]),
+    ("calibration_rank.png", "Distance calibration over training (beyond the paper)",
+     "rank correlation of log_gamma V with the true steps",
+     [(m, "calib_rank", LABELS[m]) for m in LABELS]),
     ("exploration.png", "Exploration (Sec. 5): terminal states met in training",
      "training episodes ended in a terminal state",
      [(m, "train_terminations", LABELS[m]) for m in LABELS]),
@@ -353,6 +356,43 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
      [(f"planner:{v}", metric, f"{v}: {label}") for v in PLANNERS
       for metric, label in (("ext_value_true", "true"), ("ext_value_est", "estimated"))]),
 ]
+
+
+def draw_calibration(table, out, env_name):
+    """Predicted against true distance (`gcplan.distance_calibration`) at the last
+    evaluation: the median log_gamma V of stored-state pairs k steps apart on one
+    trajectory, per method, mean +- std over seeds; the diagonal is a perfect Q."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from gcplan import CALIBRATION_K
+
+    methods = sorted({m for m, k in table if k.startswith("calib_d_k")})
+    if not methods:
+        return []
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for method in methods:
+        ks, means, stds, n = [], [], [], 0
+        for k in CALIBRATION_K:
+            per_seed = table.get((method, f"calib_d_k{k}"))
+            if per_seed:
+                last = np.array([v[-1] for _, v in per_seed.values()])
+                ks.append(k), means.append(last.mean()), stds.append(last.std())
+                n = max(n, len(last))
+        ax.errorbar(ks, means, yerr=stds, marker="o", capsize=3,
+                    label=f"{LABELS.get(method, method)} ({n} seeds)")
+    ax.plot([1, CALIBRATION_K[-1]], [1, CALIBRATION_K[-1]], "k:", label="perfect: d = k")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_title(f"{ENVS[env_name]}: distances log_gamma V at the last evaluation")
+    ax.set_xlabel("true steps k between the states (same trajectory)")
+    ax.set_ylabel("predicted steps log V / log gamma")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "calibration.png"), dpi=80)
+    plt.close(fig)
+    return ["calibration.png"]
 
 
 def draw_figures(table, out, env_name):
