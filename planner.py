@@ -12,12 +12,13 @@ import warnings
 import numpy as np
 
 
-def _check_matrix(name, M, shape=None):
+def _check_matrix(name, M, shape=None, usable=None):
+    """M as an array, if square (of `shape`) and finite on the `usable` pairs (default all)."""
     M = np.asarray(M)
     if M.ndim != 2 or M.shape[0] != M.shape[1] or M.size == 0 or (shape is not None and M.shape != shape):
         want = f"{shape}" if shape is not None else "square (N, N) with N >= 1"
         raise ValueError(f"{name} must be {want}, got shape {M.shape}")
-    if not np.all(np.isfinite(M)):
+    if not np.all(np.isfinite(M if usable is None else M[usable])):
         raise ValueError(f"{name} has non-finite entries")
     return M
 
@@ -43,7 +44,8 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
     v >= 0 this is Eq. 7's evaluation, for v < 0 the larger V is the pessimistic one);
     a contraction like Eq. 3.
     `edges` (boolean, optional) restricts the max to the trusted pairs; a row without
-    any trusted pair keeps all of its pairs.
+    any trusted pair keeps all of its pairs (`usable_pairs`). Entries outside these pairs
+    are never read: they may be NaN (see `pair_values`).
 
     solver="iterate": the paper's iteration of the update rule from v = 0 until no entry
       changes by more than `tol`, at most `max_iters` times. Eq. 3 is a contraction
@@ -57,11 +59,21 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
     Non-convergence is reported with a RuntimeWarning. With `return_info` also returns
     {"iterations", "converged", "change"}.
     """
-    R = _check_matrix("R", R)
-    V = _check_matrix("V", V, R.shape)
+    R = np.asarray(R)
+    if edges is not None:
+        edges = np.asarray(edges, bool)
+        if edges.shape != R.shape:
+            raise ValueError(f"edges must be {R.shape}, got shape {edges.shape}")
+    usable = None if edges is None else usable_pairs(edges)
+    R = _check_matrix("R", R, usable=usable)
+    V = _check_matrix("V", V, R.shape, usable)
     if (R_target is None) != (V_target is None):
         raise ValueError("give both R_target and V_target, or neither")
+    if R_target is not None:
+        R_target = _check_matrix("R_target", R_target, R.shape, usable)
+        V_target = _check_matrix("V_target", V_target, R.shape, usable)
     for name, M in (("V", V), ("V_target", V_target)):
+        M = M if M is None or usable is None else M[usable]
         if M is not None and not (np.min(M) >= 0 and np.max(M) < 1):
             raise ValueError(f"{name} must lie in [0, 1) for the iteration to converge, "
                              f"got range [{np.min(M):.4g}, {np.max(M):.4g}]")
@@ -71,13 +83,6 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
         raise ValueError("pessimistic needs R_target and V_target, and solver='iterate'")
     if max_iters < 1:
         raise ValueError(f"max_iters must be positive, got {max_iters}")
-    if R_target is not None:
-        R_target = _check_matrix("R_target", R_target, R.shape)
-        V_target = _check_matrix("V_target", V_target, R.shape)
-    if edges is not None:
-        edges = np.asarray(edges, bool)
-        if edges.shape != R.shape:
-            raise ValueError(f"edges must be {R.shape}, got shape {edges.shape}")
     select, evaluate = backups(R, V, R_target, V_target, pessimistic, edges)
     step = _policy_iteration if solver == "policy" else _value_iteration
     v, info = step(select, evaluate, tol, max_iters)
@@ -95,7 +100,7 @@ def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
     (R, V, V), evaluate (min(R, R'), min(V, V'), min(V, V')); the pessimistic ensemble:
     (min(R, R'), min(V, V'), max(V, V')) for both, since with a shared R
     min(R + V v, R + V' v) = R + min(V v, V' v) (see `solve`).
-    Pairs outside `edges` (with `usable_pairs`) get R = -inf in `select`: never chosen."""
+    Pairs outside `edges` (with `usable_pairs`) get R = -inf, V = 0 in `select`: never chosen."""
     select = evaluate = (R, V, V)
     if R_target is not None:
         R_low, V_low = np.minimum(R, R_target), np.minimum(V, V_target)
@@ -103,8 +108,10 @@ def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
             select = evaluate = (R_low, V_low, np.maximum(V, V_target))
         else:
             evaluate = (R_low, V_low, V_low)
-    if edges is not None:
-        select = (np.where(usable_pairs(edges), select[0], -np.inf),) + select[1:]
+    if edges is not None:  # the pairs outside are never chosen, whatever (NaN) they hold
+        usable = usable_pairs(edges)
+        select = (np.where(usable, select[0], -np.inf),
+                  *(V_b if V_b is V else np.where(usable, V_b, 0.0) for V_b in select[1:]))
     if R_target is None:
         evaluate = select  # Eq. 3: the selecting values evaluate, too
     return select, evaluate
@@ -204,7 +211,7 @@ def reward_bounds(V, r_lo, r_hi, gamma):
     return lower, upper
 
 
-def pair_values(agent, S, G, targets=True, chunk_pairs=4096):
+def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None):
     """Pre-plan of Algorithm 2 for all pairs (s_i, g_j), as (len(S), len(G)) float32 arrays:
 
     a[i, j] = argmax_a Q(s_i, a, g_j),  V = Q(s_i, a, g_j),  R = R(s_i, a, g_j),
@@ -212,30 +219,58 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096):
     V and V' are clipped to [0, gamma]: the true V_g(s) = E[gamma^T] with T >= 1 lies
     there, and it keeps Eq. 3 a contraction. Pairs go through the networks in chunks of
     about `chunk_pairs`, so memory stays bounded whatever N is.
+
+    With `trust` (a threshold on V, gamma^k_max), only the pairs that can be selected are
+    worth R, V' and R': Q runs on every pair, the other networks only on
+    usable = `usable_pairs`(V >= trust), returned as "usable"; elsewhere R, V' and R' are
+    NaN, so that nothing can read them unnoticed. On the usable pairs every value is bit
+    for bit the one without `trust`.
     """
     S, G = np.asarray(S, np.float32), np.asarray(G, np.float32)
     n, m = len(S), len(G)
-    nets = {"V": agent.Q.online, "R": agent.R.online}
+    gamma = agent.cfg.gamma
+    others = {"R": agent.R.online}
     if targets:
-        nets.update(V_target=agent.Q.target, R_target=agent.R.target)
-    out = {name: np.empty((n, m), np.float32) for name in nets}
+        others.update(V_target=agent.Q.target, R_target=agent.R.target)
+    out = {name: np.empty((n, m), np.float32) for name in ("V", *others)}
     out["a"] = np.empty((n, m), np.int64)
+    if trust is not None:
+        out["usable"] = np.empty((n, m), bool)
     rows_per_chunk = max(1, chunk_pairs // m)
     for lo in range(0, n, rows_per_chunk):
         hi = min(n, lo + rows_per_chunk)
         x = np.concatenate([np.repeat(S[lo:hi], m, axis=0), np.tile(G, (hi - lo, 1))], axis=1)
-        q = nets["V"](x)
+        q = agent.Q.online(x)
         a = np.argmax(q, axis=1)
         pick = np.arange(len(a))
         out["a"][lo:hi] = a.reshape(hi - lo, m)
-        for name, net in nets.items():
-            y = (q if name == "V" else net(x))[pick, a]
-            out[name][lo:hi] = y.reshape(hi - lo, m)
-    gamma = agent.cfg.gamma
-    for name in ("V", "V_target"):
-        if name in out:
-            np.clip(out[name], 0.0, gamma, out=out[name])
+        out["V"][lo:hi] = np.clip(q[pick, a], 0.0, gamma).reshape(hi - lo, m)
+        usable = None
+        if trust is not None:
+            out["usable"][lo:hi] = usable_pairs(out["V"][lo:hi] >= trust)
+            usable = out["usable"][lo:hi].ravel()
+        for name, net in others.items():
+            out[name][lo:hi] = _forward_rows(net, x, usable)[pick, a].reshape(hi - lo, m)
+    if targets:
+        np.clip(out["V_target"], 0.0, gamma, out=out["V_target"])
     return out
+
+
+def _forward_rows(net, x, rows=None):
+    """net(x) on the rows where `rows` (boolean) holds, NaN elsewhere, bit for bit as net(x).
+    The hidden layers run on those rows alone; the last, narrow and cheap, on a batch of
+    the full shape with the rows in place: BLAS rounds a narrow product differently by
+    batch size and row position, and a single row (gemv) differently, too."""
+    if rows is None or rows.all():
+        return net(x)
+    idx = np.flatnonzero(rows)
+    _, cache = net.forward(x[np.resize(idx, max(2, len(idx)))])
+    h = np.zeros((len(x), cache[-1].shape[1]), net.dtype)
+    h[idx] = cache[-1][:len(idx)]
+    y = h @ net.params[-2]
+    y += net.params[-1]
+    y[~rows] = np.nan
+    return y
 
 
 class Planner:
@@ -248,11 +283,12 @@ class Planner:
     V >= gamma^k_max) and `plan_pessimistic` (the online and target networks as an
     ensemble of two, aggregated by the min, in pre-planning and acting; see `solve`).
     `preplanned` may give `pair_values(agent, W, W)` already computed (with targets), so
-    that several variants share one pre-plan.
+    that several variants share one pre-plan. With a cut-off, R, R' and Q' run only on the
+    pairs that can be selected (`pair_values`' `trust`), in the pre-plan and in acting.
     """
 
     def __init__(self, agent, waypoints, reward_range=None, cfg=None, preplanned=None,
-                 chunk_pairs=4096):
+                 chunk_pairs=4096, all_pairs=False):
         self.agent, self.chunk_pairs = agent, chunk_pairs
         self.cfg = cfg = agent.cfg if cfg is None else cfg
         if cfg.plan_bounds and reward_range is None:
@@ -262,18 +298,24 @@ class Planner:
         self.reward_range = reward_range if cfg.plan_bounds else None
         self.W = np.asarray(waypoints, np.float32)
         self.targets = cfg.clipped
+        k_max = cfg.plan_max_segment
+        self.trust = None if k_max is None else cfg.gamma ** k_max
+        self.all_pairs = all_pairs
         if preplanned is None:
             pv = self.pairs(self.W, self.targets)
         else:
             pv = self._project({k: np.array(x) for k, x in preplanned.items()})
         targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
-        self.v, self.info = solve(pv["R"], pv["V"], *targets, edges=self.trusted(pv["V"]),
+        self.v, self.info = solve(pv["R"], pv["V"], *targets, edges=self.trusted(pv),
                                   solver=cfg.plan_solver, pessimistic=cfg.plan_pessimistic,
                                   return_info=True)
 
     def pairs(self, S, targets):
-        """pair_values of the states S against the waypoints, R projected onto its bounds."""
-        return self._project(pair_values(self.agent, S, self.W, targets, self.chunk_pairs))
+        """pair_values of the states S against the waypoints, R projected onto its bounds;
+        with a cut-off k_max, R, V' and R' only on the pairs that can be selected (unless
+        `all_pairs`, which runs every network on every pair, as a reference)."""
+        trust = None if self.all_pairs else self.trust
+        return self._project(pair_values(self.agent, S, self.W, targets, self.chunk_pairs, trust))
 
     def _project(self, pv):
         """With plan_bounds, R (and R') clipped in place to the bounds that V (V') implies."""
@@ -284,10 +326,11 @@ class Planner:
                     np.clip(pv[r], lower, upper, out=pv[r])
         return pv
 
-    def trusted(self, V):
+    def trusted(self, pv):
         """The pairs short enough to trust, V >= gamma^k_max (None: all of them)."""
-        k_max = self.cfg.plan_max_segment
-        return None if k_max is None else V >= self.cfg.gamma ** k_max
+        if self.trust is None:
+            return None
+        return pv["usable"] if "usable" in pv else pv["V"] >= self.trust
 
     def _next_waypoint(self, s, evaluate=False):
         """Algorithm 2's s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the trusted
@@ -297,7 +340,7 @@ class Planner:
         targets = self.targets and (evaluate or self.cfg.plan_pessimistic)
         pv = self.pairs(np.atleast_2d(s), targets)
         select, evaluation = backups(pv["R"], pv["V"], pv.get("R_target"), pv.get("V_target"),
-                                     self.cfg.plan_pessimistic, self.trusted(pv["V"]))
+                                     self.cfg.plan_pessimistic, self.trusted(pv))
         j = _select(select, self.v)
         return int(j[0]), float(_backup(evaluation, self.v, j)[0]), pv
 

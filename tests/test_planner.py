@@ -677,3 +677,67 @@ def test_pessimistic_needs_targets_and_iteration():
         planner.solve(R, V, pessimistic=True)
     with pytest.raises(ValueError, match="pessimistic"):
         planner.solve(R, V, R, V, solver="policy", pessimistic=True)
+
+
+# ---- the networks run only where the result can depend on them --------------------------
+
+def spread_agent(seed=0):
+    """A small agent, built deterministically, whose V = max_a Q spreads across the cut-off
+    gamma^20 (rows with no trusted pair, rows with exactly one) and whose target networks
+    differ from the online ones. Layers 64 wide: BLAS rounds one row (gemv) otherwise."""
+    from gcplan import Agent, Config
+
+    rng = np.random.default_rng(seed)
+    agent = Agent(4, 2, Config(hidden=(64, 64)), rng)
+    for net in (agent.Q.target, agent.R.target):
+        net.flat += rng.normal(0, 0.05, net.flat.shape).astype(np.float32)
+    for net in (agent.Q.online, agent.Q.target):
+        net.params[-1][...] += 0.65
+    W = (rng.standard_normal((50, 4)) * [1, 1, 0.2, 1]).astype(np.float32)
+    return agent, W
+
+
+@pytest.mark.parametrize("chunk_pairs", [4096, 128, 7])
+def test_pair_values_with_trust_are_the_all_pairs_values_where_usable(chunk_pairs):
+    """pair_values(trust=t) marks usable = usable_pairs(V >= t); there a, V, R, V', R' are bit
+    for bit those of all pairs (chunks of any size, one usable pair in a chunk included),
+    elsewhere R, V', R' are NaN."""
+    agent, W = spread_agent()
+    full = planner.pair_values(agent, W, W, chunk_pairs=chunk_pairs)
+    t = agent.cfg.gamma ** 20
+    part = planner.pair_values(agent, W, W, chunk_pairs=chunk_pairs, trust=t)
+    usable = planner.usable_pairs(full["V"] >= t)
+    np.testing.assert_array_equal(part["usable"], usable)
+    trusted = (full["V"] >= t).sum(axis=1)
+    assert usable.mean() < 0.7 and np.any(trusted == 0) and np.any(trusted == 1)
+    for k in ("a", "V"):
+        np.testing.assert_array_equal(part[k], full[k])
+    for k in ("R", "V_target", "R_target"):
+        np.testing.assert_array_equal(part[k][usable], full[k][usable])
+        assert np.all(np.isnan(part[k][~usable]))
+
+
+def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs():
+    """Every planner variant of run.PLANNERS, with R, Q', R' run on the usable pairs only,
+    pre-plans the same v and, on every state of an episode, picks the same action and
+    estimates the same value, bit for bit, as with every network on every pair."""
+    import gymnasium as gym
+    from run import PLANNERS, planner_config
+
+    agent, W = spread_agent()
+    env = gym.make("CartPole-v1")
+    for name in PLANNERS:
+        cfg = planner_config(agent.cfg, name)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            fast = planner.Planner(agent, W, (1.0, 1.0), cfg=cfg)
+            ref = planner.Planner(agent, W, (1.0, 1.0), cfg=cfg, all_pairs=True)
+        np.testing.assert_array_equal(fast.v, ref.v)
+        assert fast.info == ref.info
+        s, done, steps = env.reset(seed=3)[0], False, 0
+        while not done:
+            a = ref.act(s)
+            assert fast.act(s) == a and fast.value(s) == ref.value(s), (name, steps)
+            s, _, terminated, truncated, _ = env.step(a)
+            done, steps = terminated or truncated, steps + 1
+        assert steps >= 8
