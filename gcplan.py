@@ -15,7 +15,7 @@ goals among the least visited states of the replay buffer (`frontier_goal`) and 
 chaining, a new goal episode going on from a reached goal (`goal_episode(start=...)`).
 """
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -192,26 +192,49 @@ class Agent:
 
     def save(self, path, **arrays):
         """Save Q, Q', R, R', the Config and any arrays (waypoints, delta) to one `.npz`."""
+        mlp.save(path, **self._networks(), **arrays, config=json.dumps(asdict(self.cfg)))
+
+    def _networks(self):
+        """The networks by the names that `save` gives them."""
         nets = {"Q": self.Q.online, "Q_target": self.Q.target}
         if self.R is not None:
             nets.update(R=self.R.online, R_target=self.R.target)
-        mlp.save(path, **nets, **arrays, config=json.dumps(asdict(self.cfg)))
+        return nets
 
     @classmethod
     def load(cls, path, **overrides):
         """The agent saved by `save`, with its saved Config (fields in `overrides`
         replaced, e.g. plan_bounds=True), and the other saved arrays. The optimizer state
-        is not kept: enough to plan, not to resume training."""
+        is not kept: enough to plan, not to resume training. A file that holds no such
+        agent raises one ValueError naming the file and the fault."""
         items = mlp.load(path)
+        path = mlp._npz(path)
+        try:
+            saved = json.loads(str(items.pop("config")))
+        except (KeyError, ValueError):
+            saved = None
+        if not isinstance(saved, dict):
+            raise ValueError(f"{path}: no readable Config (not a saved agent?)")
+        unknown = sorted(set(saved) - {f.name for f in fields(Config)})
+        if unknown:  # a field this version does not know would change what the agent does
+            raise ValueError(f"{path}: Config fields {', '.join(unknown)} are unknown to this "
+                             "version (saved by a newer one?)")
+        missing = [n for n in ("Q", "Q_target") if not isinstance(items.get(n), MLP)]
+        if missing or ("R" in items) != ("R_target" in items):
+            raise ValueError(f"{path}: networks Q, Q_target (and R, R_target) expected, found "
+                             f"{sorted(k for k, v in items.items() if isinstance(v, MLP))}")
         Q = items["Q"]
-        saved = json.loads(str(items.pop("config")))
-        cfg = Config(**{**saved, "hidden": tuple(saved["hidden"]), "goal_d": tuple(saved["goal_d"]),
-                        **overrides})
-        agent = cls(Q.sizes[0] // 2, Q.sizes[-1], cfg, np.random.default_rng(0), "R" in items)
-        for net, name in ((agent.Q, "Q"), (agent.R, "R")):
-            if net is not None:
-                net.online.flat[...] = items.pop(name).flat
-                net.target.flat[...] = items.pop(name + "_target").flat
+        try:
+            tuples = {k: tuple(saved[k]) for k in ("hidden", "goal_d") if k in saved}  # JSON lists
+            cfg = Config(**{**saved, **tuples, **overrides})
+            agent = cls(Q.sizes[0] // 2, Q.sizes[-1], cfg, np.random.default_rng(0), "R" in items)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: {e}") from None
+        for name, net in agent._networks().items():
+            if items[name].sizes != net.sizes:
+                raise ValueError(f"{path}: network {name} has sizes {items[name].sizes}, but Q's "
+                                 f"input and output and Config.hidden {cfg.hidden} need {net.sizes}")
+            net.flat[...] = items.pop(name).flat
         return agent, items
 
 

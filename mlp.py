@@ -10,6 +10,11 @@ All parameters of a network live in one flat array (`net.flat`); `net.params` ar
 views `[W1, b1, W2, b2, ...]` into it, `W` shaped `(fan_in, fan_out)`. The gradients
 live likewise in `net.grad`. Adam and the Polyak update then run on one array each.
 """
+import io
+import os
+import zipfile
+import zlib
+
 import numpy as np
 
 
@@ -17,9 +22,13 @@ class MLP:
     """y = W_L relu(... relu(x W_1 + b_1) ...) + b_L, initialised like torch.nn.Linear."""
 
     def __init__(self, sizes, rng, dtype=np.float32):
-        self.sizes = tuple(int(n) for n in sizes)
-        if len(self.sizes) < 2 or min(self.sizes) < 1:
-            raise ValueError(f"MLP sizes must be at least two positive layer widths, got {sizes}")
+        widths = list(sizes) if np.iterable(sizes) else []
+        # Integers only: int(2.7) would silently make a layer of width 2.
+        if len(widths) < 2 or not all(isinstance(n, (int, np.integer)) and not isinstance(n, bool)
+                                      and n >= 1 for n in widths):
+            raise ValueError(f"MLP sizes must be at least two positive integer layer widths, "
+                             f"got {sizes}")
+        self.sizes = tuple(int(n) for n in widths)
         shapes = []
         for fan_in, fan_out in zip(self.sizes[:-1], self.sizes[1:]):
             shapes += [(fan_in, fan_out), (fan_out,)]
@@ -135,12 +144,31 @@ class Adam:
             p -= tmp
 
 def _npz(path):
-    path = str(path)
+    path = os.fspath(path)
     return path if path.endswith(".npz") else path + ".npz"
 
 
+def atomic_write(path, data):
+    """Write `data` (bytes or str) to `path` through a temporary file in the same folder
+    and os.replace: a kill at any moment leaves the old file or the new one, never a
+    truncated one."""
+    path = os.fspath(path)
+    tmp = f"{path}.{os.getpid()}.tmp"  # one writer per process; not matched by *.npz
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())  # the content is on disk before the name points to it
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
 def save(path, **items):
-    """Save networks (sizes and parameters) and plain arrays by name to one `.npz` file."""
+    """Save networks (sizes and parameters) and plain arrays by name to one `.npz` file,
+    crash-safe (`atomic_write`)."""
     arrays = {}
     for name, item in items.items():
         if "/" in name:
@@ -150,20 +178,54 @@ def save(path, **items):
             arrays[f"{name}/flat"] = item.flat
         else:
             arrays[name] = np.asarray(item)
-    np.savez(_npz(path), **arrays)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write(_npz(path), buffer.getvalue())
 
 
 def load(path):
-    """Load what `save` wrote, as a dict name -> MLP (networks) or ndarray (arrays)."""
+    """Load what `save` wrote, as a dict name -> MLP (networks) or ndarray (arrays).
+
+    A file that is not such an .npz (damaged, truncated, another format, a network whose
+    parameters do not fit its sizes) raises one ValueError naming the file and the fault;
+    a missing file, the OSError."""
+    path = _npz(path)
+    with open(path, "rb") as f:
+        zipped = f.read(2) == b"PK"
+    if not zipfile.is_zipfile(path):  # e.g. cut short by a kill: the zip index is at the end
+        raise ValueError(f"{path}: " + ("truncated or damaged .npz file" if zipped else
+                                        "not an .npz file"))
+    try:
+        with np.load(path) as data:
+            arrays = {key: data[key] for key in data.files}
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, NotImplementedError,
+            RuntimeError) as e:  # what zipfile and NumPy raise on damaged content
+        raise ValueError(f"{path}: damaged .npz file ({e})") from None
     items = {}
-    with np.load(_npz(path)) as data:
-        for key in data.files:
-            name, slash, field = key.partition("/")
-            if not slash:
-                items[name] = data[key]
-            elif field == "sizes":
-                flat = data[f"{name}/flat"]
-                net = MLP(data[key], np.random.default_rng(0), dtype=flat.dtype)
-                net.flat[...] = flat
-                items[name] = net
+    for key, value in arrays.items():
+        name, slash, field = key.partition("/")
+        if not slash:
+            items[name] = value
+        elif field == "sizes":
+            if f"{name}/flat" not in arrays:
+                raise ValueError(f"{path}: network {name!r} has sizes but no parameters")
+            items[name] = _network(path, name, value, arrays[f"{name}/flat"])
+        elif field != "flat" or f"{name}/sizes" not in arrays:
+            raise ValueError(f"{path}: entry {key!r} belongs to no saved network")
     return items
+
+
+def _network(path, name, sizes, flat):
+    """The MLP of `sizes` with the parameters `flat`, or a ValueError saying why not."""
+    if sizes.ndim != 1 or sizes.dtype.kind not in "iu" or flat.ndim != 1 or flat.dtype.kind != "f":
+        raise ValueError(f"{path}: network {name!r}: sizes {sizes.dtype}{list(sizes.shape)} and "
+                         f"parameters {flat.dtype}{list(flat.shape)} are not a saved network's")
+    try:
+        net = MLP(sizes.tolist(), np.random.default_rng(0), dtype=flat.dtype)
+    except ValueError as e:
+        raise ValueError(f"{path}: network {name!r}: {e}") from None
+    if net.flat.size != flat.size:
+        raise ValueError(f"{path}: network {name!r} of sizes {net.sizes} needs {net.flat.size} "
+                         f"parameters, the file has {flat.size}")
+    net.flat[...] = flat
+    return net

@@ -52,11 +52,17 @@ class ReplayBuffer:
                 "s2": self.s2[idx], "g": self.g[idx], "terminated": self.terminated[idx]}
 
     def reward_range(self):
-        """(r_lo, r_hi): the smallest and largest external reward stored so far."""
+        """(r_lo, r_hi): the smallest and largest external reward stored so far; a
+        ValueError if a stored reward is NaN or infinite."""
         if self.size == 0:
             raise ValueError("the reward range of an empty replay buffer is undefined")
         r = self.r[:self.size]
-        return float(r.min()), float(r.max())
+        lo, hi = float(r.min()), float(r.max())  # NaN if any reward is NaN
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            bad = np.flatnonzero(~np.isfinite(r))
+            raise ValueError(f"{len(bad)} stored rewards are not finite (first at slot {bad[0]}): "
+                             "the reward range is undefined")
+        return lo, hi
 
     def sample_states(self, n, rng):
         """n distinct visited states (the waypoint set W of Sec. 4.2), fewer if fewer are stored."""
