@@ -479,14 +479,49 @@ def test_dqn_episode_cartpole():
     assert steps == 3 and len(buf) == total + 3 and not buf.terminated[total:total + 3].any()
 
 
-def test_gc_evaluate_bounds():
-    env = gym.make("CartPole-v1")
-    rng = np.random.default_rng(2)
-    agent = Agent(4, 2, Config(hidden=(8,)), rng)
-    delta = goal_scale(env, rng, steps=200)
-    true, estimate = gcplan.gc_evaluate(env, agent, delta, rng, episodes=3)
-    assert 0.0 <= true <= agent.cfg.gamma
-    assert np.isfinite(estimate)
+class LineWorld:
+    """A 1-D walk from s = 0: action 1 steps +1, action 0 steps -1; s = -5 is terminal,
+    and the episode is truncated after 8 steps."""
+
+    def reset(self, seed=None):
+        self.s, self.t = 0.0, 0
+        return np.array([self.s], np.float32), {}
+
+    def step(self, a):
+        self.s += 1.0 if a == 1 else -1.0
+        self.t += 1
+        return np.array([self.s], np.float32), 0.0, self.s == -5, self.t == 8, {}
+
+
+class TowardsGoal:
+    """pi_g walks towards g, Q(s, ., g) = (-g, g): max_a Q = |g|. Records the goals."""
+    cfg = Config()
+
+    def __init__(self):
+        self.goals = []
+
+    def q_values(self, s, g):
+        self.goals.append(float(g[0]))
+        return np.array([[-g[0], g[0]]])
+
+    def act(self, s, g):
+        return int(g[0] > s[0])
+
+
+def test_gc_evaluate_is_the_mean_discounted_time_to_the_goal():
+    """By hand, with delta = 1: walking towards g from 0, g is reached after
+    T = max(1, ceil(|g| - 1)) steps, counted as gamma^T if T <= 8 (the time limit) for
+    g > 0 and T <= 5 (the terminal state, itself still a hit) for g < 0, else 0."""
+    agent, gamma = TowardsGoal(), Config().gamma
+    true, estimate = gcplan.gc_evaluate(LineWorld(), agent, np.ones(1, np.float32),
+                                        np.random.default_rng(2), episodes=200)
+    g = np.array(agent.goals, np.float32)
+    T = np.maximum(1, np.ceil(np.abs(g) - 1))
+    hit = T <= np.where(g > 0, 8, 5)
+    assert len(g) == 200 and 0.2 < hit.mean() < 0.8  # both kinds of episode occur
+    assert np.any(hit & (g < 0) & (T == 5))  # a goal reached on the terminal step
+    assert true == pytest.approx(np.mean(np.where(hit, gamma ** T, 0.0)), rel=1e-12)
+    assert estimate == pytest.approx(np.mean(np.abs(g)), rel=1e-6)
 
 
 # ---- beyond the paper: frontier goals and goal chaining (Sec. 5) -----------------------------
