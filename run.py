@@ -17,6 +17,7 @@ processes.
 """
 import argparse
 import csv
+import io
 import json
 import os
 import platform
@@ -30,6 +31,8 @@ from dataclasses import asdict, dataclass, fields, replace
 from multiprocessing import get_context
 
 import numpy as np
+
+from mlp import atomic_write
 
 ENVS = {"cartpole": "CartPole-v1", "mountaincar": "MountainCar-v0"}
 METRICS = ("gc_return", "external_return", "gc_value_true", "gc_value_est",
@@ -231,22 +234,49 @@ def plan_evaluate(agent, cfg, waypoints, reward_range, preplanned, env, seeds):
 # ---- results: figures and summary ------------------------------------------------------
 
 def read_metrics(path):
-    """metrics.csv as a dict (method, metric) -> {seed: (steps, values)}."""
-    table = {}
+    """metrics.csv as a dict (method, metric) -> {seed: (steps, values)}, steps ascending.
+
+    A last line without its line end, a write cut short by a kill, is left out; a later
+    row for the same (seed, method, step, metric) replaces an earlier one. Any other
+    unreadable row raises a ValueError naming the file and the line."""
     with open(path, newline="") as f:
-        for row in csv.DictReader(f):
-            key = (row["method"], row["metric"])
-            steps, values = table.setdefault(key, {}).setdefault(int(row["seed"]), ([], []))
-            steps.append(int(row["step"]))
-            values.append(float(row["value"]))
+        text = f.read()
+    reader = csv.DictReader(io.StringIO(text[:text.rfind("\n") + 1]))
+    values = {}
+    for row in reader:
+        try:
+            key = (row["method"], row["metric"], int(row["seed"]), int(row["step"]))
+            values[key] = float(row["value"])
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"{path}, line {reader.line_num}: not a row of seed, method, step, "
+                             f"metric, value: {row}") from None
+    table = {}
+    for (method, metric, seed, step), value in sorted(values.items()):
+        steps, vals = table.setdefault((method, metric), {}).setdefault(seed, ([], []))
+        steps.append(step)
+        vals.append(value)
     return table
 
 
 def _curve(per_seed):
-    """Mean and std over seeds at the steps that every seed has reached."""
+    """At the steps that every seed has reached: the mean over seeds and a band of +-1 std
+    around it, cut to the seeds' min and max, so that it never leaves the values the
+    metric can take (0-500 on CartPole, say)."""
     common = sorted(set.intersection(*(set(st) for st, _ in per_seed.values())))
     values = np.array([[dict(zip(st, v))[x] for x in common] for st, v in per_seed.values()])
-    return np.array(common), values.mean(0), values.std(0)
+    mean, std = values.mean(0), values.std(0)
+    return (np.array(common), mean, np.maximum(mean - std, values.min(0)),
+            np.minimum(mean + std, values.max(0)))
+
+
+def bootstrap_ci(values, level=0.95, resamples=10_000, seed=0):
+    """The percentile bootstrap interval of the mean of `values` (one per seed): the
+    (1 - level)/2 and (1 + level)/2 quantiles of the means of `resamples` resamples of the
+    values with replacement, drawn by a Generator seeded with `seed`."""
+    x = np.asarray(values, np.float64)
+    means = x[np.random.default_rng(seed).integers(len(x), size=(resamples, len(x)))].mean(1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
 
 
 LABELS = {"planner": "Waypoint-based planning", "dqn": "Standard RL",
@@ -280,16 +310,18 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
     ("ablation_return.png", "Planner variants on the same agents (--ablation)",
      "undiscounted external return",
      [("dqn", "external_return", LABELS["dqn"])]
-     + [(f"planner:{v}", "external_return", v) for v in PLANNERS]),
+     + [(f"planner:{v}", "external_return", "same agent") for v in PLANNERS]),
     ("ablation_value.png", "Planner variants: planned V(s0) and true value (--ablation)",
      "discounted external return",
-     [(f"planner:{v}", metric, f"{v}: {label}") for v in PLANNERS
+     [(f"planner:{v}", metric, label) for v in PLANNERS
       for metric, label in (("ext_value_true", "true"), ("ext_value_est", "estimated"))]),
 ]
+BAND = "mean over seeds; band: +-1 std, cut to the seeds' min-max"
 
 
 def draw_figures(table, out, env_name):
-    """The paper's panels: mean over seeds with a +-1 std band, x = training steps."""
+    """The paper's panels, x = training steps: per method the mean over seeds and a band
+    of +-1 std within the seeds' range (`_curve`); each line names its method and seeds."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -302,14 +334,14 @@ def draw_figures(table, out, env_name):
             continue
         fig, ax = plt.subplots(figsize=(6, 4))
         for method, metric, label in present:
-            x, mean, std = _curve(table[(method, metric)])
-            ax.plot(x, mean, "--" if metric.endswith("_est") else "-",
-                    label=f"{label} ({len(table[(method, metric)])} seeds)")
-            ax.fill_between(x, mean - std, mean + std, alpha=0.25)
-        ax.set_title(f"{ENVS[env_name]}: {title}")
+            x, mean, lo, hi = _curve(table[(method, metric)])
+            line, = ax.plot(x, mean, "--" if metric.endswith("_est") else "-",
+                            label=f"{method}, {label} ({len(table[(method, metric)])} seeds)")
+            ax.fill_between(x, lo, hi, alpha=0.25, color=line.get_color())
+        ax.set_title(f"{ENVS.get(env_name, env_name)}: {title}")
         ax.set_xlabel("training steps")
         ax.set_ylabel(ylabel)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, title=BAND, title_fontsize=7)
         ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(os.path.join(out, name), dpi=80)
@@ -319,16 +351,68 @@ def draw_figures(table, out, env_name):
 
 
 def summarize(table):
-    """A markdown table: per method and metric, the last evaluation of every seed."""
-    lines = ["| method | metric | step | mean | std | seeds |", "|---|---|---|---|---|---|"]
+    """A markdown table: per method and metric, the last evaluation of every seed as
+    mean +- std over seeds and the 95% bootstrap interval of the mean (`bootstrap_ci`)."""
+    lines = ["| method | metric | step | mean +- std | 95% CI | seeds |",
+             "|---|---|---|---|---|---|"]
     for (method, metric), per_seed in sorted(table.items()):
         last = [(st[-1], v[-1]) for st, v in per_seed.values()]
         steps = sorted({st for st, _ in last})
         values = np.array([v for _, v in last])
         step = str(steps[0]) if len(steps) == 1 else f"{steps[0]}-{steps[-1]}"
-        lines.append(f"| {method} | {metric} | {step} | {values.mean():.4g} | "
-                     f"{values.std():.3g} | {len(values)} |")
-    return "\n".join(lines) + "\n"
+        ci = "[{:.4g}, {:.4g}]".format(*bootstrap_ci(values)) if len(values) > 1 else "-"
+        lines.append(f"| {method} | {metric} | {step} | {values.mean():.4g} +- {values.std():.3g} "
+                     f"| {ci} | {len(values)} |")
+    return "\n".join(lines) + (
+        "\n\nstd over seeds (ddof 0); 95% CI: percentile bootstrap of the mean over seeds "
+        "(10000 resamples), narrower than the truth with few seeds.\n")
+
+
+def write_report(out, config):
+    """The figures and summary.md of the run in the folder `out`, from its metrics.csv and
+    its config (the dict of config.json); returns (summary text, figure files)."""
+    table = read_metrics(os.path.join(out, "metrics.csv"))
+    if not table:
+        raise ValueError(f"{os.path.join(out, 'metrics.csv')}: nothing was measured")
+    s = config["settings"]
+    seeds = len({seed for per_seed in table.values() for seed in per_seed})
+    if "wall_seconds" not in config:  # config.json is completed only when a run ends
+        status = "did not finish"
+    else:
+        status = ("interrupted, " if config.get("interrupted") else "failed, "
+                  if config.get("failed") else "") + f"{config['wall_seconds'] / 60:.1f} min"
+    figures = draw_figures(table, out, s["env"])
+    env_id = ENVS.get(s["env"], s["env"])
+    text = f"# {env_id}: {seeds} seeds x {s['steps']} steps ({status})\n\n" + summarize(table)
+    atomic_write(os.path.join(out, "summary.md"), text)
+    return text, figures
+
+
+def report(run_dir):
+    """python run.py report RUN: redraw the figures and summary.md of a run folder from
+    its metrics.csv and config.json (e.g. after a run that ended before drawing them)."""
+    try:
+        text, figures = write_report(run_dir, _run_config(run_dir))
+    except (OSError, ValueError) as e:
+        raise SystemExit(_fail(f"cannot report on {run_dir!r}: {e}"))
+    print(text)
+    print(f"in {run_dir}: summary.md, {', '.join(figures)}")
+    return 0
+
+
+def _run_config(run_dir):
+    """The config.json of a run folder, with the settings its readers need, or a
+    ValueError (OSError if missing) naming the file."""
+    path = os.path.join(run_dir, "config.json")
+    with open(path) as f:
+        try:
+            config = json.load(f)
+        except ValueError as e:
+            raise ValueError(f"{path}: not JSON ({e})") from None
+    settings = config.get("settings") if isinstance(config, dict) else None
+    if not isinstance(settings, dict) or not {"env", "steps"} <= set(settings):
+        raise ValueError(f"{path}: no settings with env and steps: not a run's config.json")
+    return config
 
 
 # ---- command line ------------------------------------------------------------------------
@@ -545,60 +629,117 @@ def run_experiment(s, out):
 
 # ---- python run.py replan RUN: the planner variants on the saved agents ------------------
 
+REPLAN_FIELDS = ("path", "variant", "return", "worst", "true", "estimate", "converged", "preplan_s")
+
+
 def replan_one(task):
-    """Evaluate one planner variant on one saved agent: mean return, the discounted
-    return and the planner's estimate of it, and the time to pre-plan."""
+    """Evaluate one planner variant on one saved agent: mean return, the worst episode,
+    the discounted return and the planner's estimate of it, and the time to pre-plan."""
     import gymnasium as gym
     from gcplan import Agent
     from planner import Planner, plan_episode
 
-    path, env_name, variant, episodes = task
+    path, env_id, variant, episodes = task
     agent, arrays = Agent.load(path)
     agent.cfg = planner_config(agent.cfg, variant)
-    env = gym.make(ENVS[env_name])
+    env = gym.make(env_id)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
         t = time.perf_counter()
         planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]))
         preplan = time.perf_counter() - t
     runs = np.array([plan_episode(env, planner, 10_000 + i) for i in range(episodes)])
-    return {"variant": variant, "path": path, "return": runs[:, 0].mean(),
+    return {"path": path, "variant": variant, "return": runs[:, 0].mean(),
             "worst": runs[:, 0].min(), "true": runs[:, 1].mean(), "estimate": runs[:, 2].mean(),
-            "converged": planner.info["converged"], "preplan_s": preplan}
+            "converged": bool(planner.info["converged"]), "preplan_s": preplan}
+
+
+def _check_agent(path, env):
+    """A ValueError naming `path` unless it holds a goal-conditioned agent with waypoints
+    and a reward range for the states and actions of `env`."""
+    from gcplan import Agent
+
+    agent, arrays = Agent.load(path)
+    dims = (env.observation_space.shape[0], env.action_space.n)
+    if agent.R is None:
+        raise ValueError(f"{path}: a standard-RL agent (no R-network): nothing to plan with")
+    if (agent.state_dim, agent.n_actions) != dims:
+        raise ValueError(f"{path}: an agent for {agent.state_dim}-dimensional states and "
+                         f"{agent.n_actions} actions, but the run's environment {env.spec.id} "
+                         f"has {dims[0]} and {dims[1]}")
+    waypoints, reward_range = arrays.get("waypoints"), arrays.get("reward_range")
+    if waypoints is None or waypoints.ndim != 2 or waypoints.shape[1:] != dims[:1] \
+            or len(waypoints) == 0:
+        raise ValueError(f"{path}: no waypoints of {dims[0]}-dimensional states saved with "
+                         "the agent")
+    if reward_range is None or reward_range.shape != (2,) \
+            or not np.all(np.isfinite(reward_range)):
+        raise ValueError(f"{path}: no finite reward range (lo, hi) saved with the agent")
 
 
 def replan(run_dir, episodes=20, jobs=0):
     """python run.py replan RUN: every planner variant on the final planner agents of a
-    finished run (the same agents and waypoints for each variant), as replan.md."""
+    run (the same agents and waypoints for each variant), as replan.md and replan.csv.
+    A file that cannot be replanned is listed and left out; exit code 2 if there is one."""
     import glob
+    import gymnasium as gym
+
     paths = sorted(glob.glob(os.path.join(run_dir, "seed*_planner.npz")))
     if not paths:
         raise SystemExit(_fail(f"no seed*_planner.npz in {run_dir!r}: give a run's folder"))
     try:
-        with open(os.path.join(run_dir, "config.json")) as f:
-            env_name = json.load(f)["settings"]["env"]
-    except (OSError, KeyError, ValueError) as e:
+        env_name = _run_config(run_dir)["settings"]["env"]
+        env = gym.make(ENVS.get(env_name, env_name))
+    except (OSError, ValueError, gym.error.Error) as e:
         raise SystemExit(_fail(f"cannot read the run's config.json in {run_dir!r}: {e}"))
-    tasks = [(p, env_name, v, episodes) for v in PLANNERS for p in paths]
+    bad = {}
+    for path in paths:
+        try:
+            _check_agent(path, env)
+        except (OSError, ValueError) as e:
+            bad[path] = str(e)
+    good = [p for p in paths if p not in bad]
+    if not good:
+        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+        raise SystemExit(_fail(f"no agent in {run_dir!r} can be replanned: {bad[paths[0]]}{more}"))
+    tasks = [(p, env.spec.id, v, episodes) for v in PLANNERS for p in good]
     _set_blas_threads(1)
+    results = []
     with ProcessPoolExecutor(jobs or os.cpu_count(), mp_context=get_context("spawn")) as pool:
-        results = list(pool.map(replan_one, tasks))
-    lines = [f"# {ENVS[env_name]}: planner variants on the agents of {run_dir}",
-             f"({len(paths)} seeds, {episodes} episodes each; mean +- std over seeds)", "",
+        for task, future in [(t, pool.submit(replan_one, t)) for t in tasks]:
+            try:
+                results.append(future.result())
+            except ValueError as e:  # e.g. a diverged agent's non-finite values
+                bad.setdefault(task[0], f"{task[0]}: planner {task[2]}: {e}")
+    results = [r for r in results if r["path"] not in bad]  # every variant on the same agents
+    lines = [f"# {env.spec.id}: planner variants on the agents of {run_dir}",
+             f"({len(paths) - len(bad)} seeds, {episodes} episodes each; mean +- std over "
+             "seeds)", "",
              "| variant | return | worst episode | discounted return | estimate V(s0) | "
              "converged | pre-plan s |", "|---|---|---|---|---|---|---|"]
     for v in PLANNERS:
         rs = [r for r in results if r["variant"] == v]
         col = lambda k: np.array([r[k] for r in rs], float)
-        lines.append(f"| {v} | {col('return').mean():.1f} +- {col('return').std():.1f} | "
-                     f"{col('worst').mean():.0f} | {col('true').mean():.1f} +- {col('true').std():.1f} | "
-                     f"{col('estimate').mean():.1f} +- {col('estimate').std():.1f} | "
-                     f"{int(col('converged').sum())}/{len(rs)} | {col('preplan_s').mean():.1f} |")
+        if rs:
+            lines.append(f"| {v} | {col('return').mean():.1f} +- {col('return').std():.1f} | "
+                         f"{col('worst').mean():.0f} | "
+                         f"{col('true').mean():.1f} +- {col('true').std():.1f} | "
+                         f"{col('estimate').mean():.1f} +- {col('estimate').std():.1f} | "
+                         f"{int(col('converged').sum())}/{len(rs)} | "
+                         f"{col('preplan_s').mean():.1f} |")
+    if bad:
+        lines += ["", "Not replanned:"] + [f"- {message}" for message in bad.values()]
     text = "\n".join(lines) + "\n"
-    with open(os.path.join(run_dir, "replan.md"), "w") as f:
-        f.write(text)
+    table = io.StringIO()
+    writer = csv.DictWriter(table, REPLAN_FIELDS)
+    writer.writeheader()
+    writer.writerows(results)
+    atomic_write(os.path.join(run_dir, "replan.csv"), table.getvalue())
+    atomic_write(os.path.join(run_dir, "replan.md"), text)
     print(text)
-    return 0
+    for message in bad.values():
+        _fail(message)
+    return 2 if bad else 0
 
 
 # ---- python run.py bench: the two hot paths and the training loop -----------------------
@@ -614,15 +755,18 @@ def _timed(fn, repeats):
     return float(np.median(times)), min(times), max(times)
 
 
-def _bench_agent(seed=0):
+def _bench_agent(quick, seed=0):
+    """CartPole, a fresh agent with the paper's network (with --quick QUICK's tiny one),
+    an empty buffer, delta and the random stream."""
     import gymnasium as gym
     from gcplan import Agent, Config, goal_scale
     from replay import ReplayBuffer
 
     env = gym.make("CartPole-v1")
     rng = np.random.default_rng(seed)
-    agent = Agent(4, 2, Config(), rng)
-    return env, agent, ReplayBuffer(100_000, 4), goal_scale(env, rng, Config().delta_steps), rng
+    cfg = Config(hidden=QUICK["hidden"]) if quick else Config()
+    agent = Agent(4, 2, cfg, rng)
+    return env, agent, ReplayBuffer(100_000, 4), goal_scale(env, rng, cfg.delta_steps), rng
 
 
 def _train_steps(env, agent, buffer, delta, rng, steps):
@@ -634,16 +778,17 @@ def _train_steps(env, agent, buffer, delta, rng, steps):
 
 def bench_training(quick, agent_path=None):
     """Updates/s of Agent.update and steps/s of the whole loop of Algorithm 1 (CartPole,
-    the paper's network), in this process's BLAS threads."""
-    env, agent, buffer, delta, rng = _bench_agent()
-    steps = 400 if quick else 3000
+    the paper's network, with --quick a tiny one), in this process's BLAS threads."""
+    env, agent, buffer, delta, rng = _bench_agent(quick)
+    steps = 300 if quick else 3000  # --quick: enough waypoints for bench_planning's N=200
     _train_steps(env, agent, buffer, delta, rng, steps)  # fills the buffer, trains a little
     batches = [buffer.sample(agent.cfg.batch_size, rng) for _ in range(steps)]
     upd = _timed(lambda: [agent.update(b) for b in batches], 2 if quick else 5)
     loop = _timed(lambda: _train_steps(env, agent, buffer, delta, rng, steps), 2 if quick else 3)
     if agent_path:
         agent.save(agent_path, waypoints=buffer.sample_states(2000, rng))
-    out = {"updates_per_s": steps / upd[0], "updates_per_s_min": steps / upd[2],
+    out = {"network": "-".join(map(str, agent.cfg.hidden)),
+           "updates_per_s": steps / upd[0], "updates_per_s_min": steps / upd[2],
            "updates_per_s_max": steps / upd[1], "steps_per_s": steps / loop[0],
            "steps_per_s_min": steps / loop[2], "steps_per_s_max": steps / loop[1]}
     b = np.ones((400, 300), np.float32)
@@ -656,7 +801,7 @@ def bench_training(quick, agent_path=None):
 
 def bench_parallel(quick):
     """Steps/s of one training process, for the seeds-in-parallel measurement."""
-    env, agent, buffer, delta, rng = _bench_agent()
+    env, agent, buffer, delta, rng = _bench_agent(quick)
     steps = 300 if quick else 2000
     t = time.perf_counter()
     _train_steps(env, agent, buffer, delta, rng, steps)
@@ -679,7 +824,7 @@ def bench_planning(quick, agent_path):
     out = {"sgemm_gflops": 2 * chunk * 400 * 300 / gemm[0] / 1e9}
     sizes = agent.Q.online.sizes
     flop_per_pair = 4 * sum(2 * m * n for m, n in zip(sizes[:-1], sizes[1:]))
-    sizes_n = (250, 500) if quick else (250, 500, 1000, 2000)
+    sizes_n = (100, 200) if quick else (250, 500, 1000, 2000)
     for n in sizes_n:
         W = states[:n]
         med, lo, hi = _timed(lambda: pair_values(agent, W, W), 1 if quick else 3)
@@ -691,7 +836,7 @@ def bench_planning(quick, agent_path):
         out.update({f"preplan_s_N{n}": med, f"preplan_s_min_N{n}": lo, f"preplan_s_max_N{n}": hi,
                     f"preplan_gflops_N{n}": n * n * flop_per_pair / med / 1e9,
                     f"preplan_peak_mb_N{n}": peak / 2**20 - result_mb})
-    n = sizes_n[-2] if not quick else sizes_n[-1]  # N = 1000 (500 with --quick)
+    n = sizes_n[-2] if not quick else sizes_n[-1]  # N = 1000 (200 with --quick)
     pv = pair_values(agent, states[:n], states[:n])
     for dp_key, act_key, name in (("dp", "act_ms_default", Settings.planner),
                                   ("dp_paper", "act_ms", "paper")):
@@ -720,19 +865,22 @@ def bench(quick, out_path="bench.json"):
     """python run.py bench: print one table and write bench.json (a flat object)."""
     import tempfile
     cores = os.cpu_count() or 1
-    stolen_before = _cpu_times()
-    with tempfile.TemporaryDirectory() as tmp:
-        agent_path = os.path.join(tmp, "agent.npz")
-        r = _in_process(bench_training, quick, agent_path)[0]
-        r.update(_in_process(bench_planning, quick, agent_path, threads=cores)[0])
-    one = _in_process(bench_parallel, quick)[0]
-    both = _in_process(bench_parallel, quick, processes=2)
-    r.update(parallel_steps_per_s_1=one, parallel_steps_per_s_2=sum(both),
-             parallel_speedup=sum(both) / one, cores=cores, blas=_blas_name(), quick=quick,
-             cpu_stolen=_stolen(stolen_before, _cpu_times()))
-    with open(out_path, "w") as f:
-        json.dump(r, f, indent=2)
-    rows = [("update (batch 32, 400-300, Q and R), 1 thread", f"{r['updates_per_s']:.0f} updates/s",
+
+    def measure():
+        with tempfile.TemporaryDirectory() as tmp:
+            agent_path = os.path.join(tmp, "agent.npz")
+            r = _in_process(bench_training, quick, agent_path)[0]
+            r.update(_in_process(bench_planning, quick, agent_path, threads=cores)[0])
+        one = _in_process(bench_parallel, quick)[0]
+        both = _in_process(bench_parallel, quick, processes=2)
+        return {**r, "parallel_steps_per_s_1": one, "parallel_steps_per_s_2": sum(both),
+                "parallel_speedup": sum(both) / one}
+
+    r, stolen = _steal_during(measure)
+    r.update(cores=cores, blas=_blas_name(), quick=quick, cpu_stolen=stolen)
+    atomic_write(out_path, json.dumps(r, indent=2))
+    rows = [(f"update (batch 32, {r['network']}, Q and R), 1 thread",
+             f"{r['updates_per_s']:.0f} updates/s",
              f"[{r['updates_per_s_min']:.0f}, {r['updates_per_s_max']:.0f}]"),
             ("training loop of Algorithm 1, 1 thread", f"{r['steps_per_s']:.0f} steps/s",
              f"{r['steps_per_s'] / r['updates_per_s']:.0%} of update rate"),
@@ -744,7 +892,7 @@ def bench(quick, out_path="bench.json"):
                      f"{r[f'preplan_gflops_N{n}']:.0f} GFLOP/s = "
                      f"{r[f'preplan_gflops_N{n}'] / r['sgemm_gflops']:.0%} of sgemm, "
                      f"peak +{r[f'preplan_peak_mb_N{n}']:.0f} MB"))
-    n = 500 if quick else 1000
+    n = 200 if quick else 1000
     rows += [(f"waypoint DP N={n}, default planner ({Settings.planner})",
               f"{r[f'dp_ms_per_iter_N{n}']:.2f} ms/iteration",
               f"{r[f'dp_iters_N{n}']} iterations, converged {r[f'dp_converged_N{n}']}"),
@@ -766,22 +914,22 @@ def bench(quick, out_path="bench.json"):
     return 0
 
 
-def _cpu_times():
-    """(steal, total) jiffies of all CPUs from Linux's /proc/stat, or None elsewhere."""
-    try:
-        with open("/proc/stat") as f:
-            jiffies = [int(x) for x in f.readline().split()[1:]]
-        return jiffies[7], sum(jiffies[:8])  # user nice system idle iowait irq softirq steal
-    except (OSError, ValueError, IndexError):
-        return None
+def _steal_during(fn, stat="/proc/stat"):
+    """fn() and the share of all CPU time that a hypervisor gave to other machines while it
+    ran (Linux's steal column; None where `stat` cannot be read): on a shared host, the
+    timings it overlaps are slower than the hardware allows."""
+    def jiffies():  # (steal, total) of user nice system idle iowait irq softirq steal
+        try:
+            with open(stat) as f:
+                j = [int(x) for x in f.readline().split()[1:9]]
+            return j[7], sum(j)
+        except (OSError, ValueError, IndexError):
+            return None
 
-
-def _stolen(before, after):
-    """The fraction of CPU time a hypervisor gave to other machines between two readings:
-    on a shared host, the timings it overlaps are slower than the hardware allows."""
+    before, result, after = jiffies(), fn(), jiffies()
     if before is None or after is None or after[1] <= before[1]:
-        return None
-    return (after[0] - before[0]) / (after[1] - before[1])
+        return result, None
+    return result, (after[0] - before[0]) / (after[1] - before[1])
 
 
 def _blas_name():
@@ -792,17 +940,36 @@ def _blas_name():
         return "unknown"
 
 
+def run_command(argv):
+    """The subcommands replan, bench and report, with their own --help."""
+    p = _Parser(prog="run.py", description="The subcommands besides running an experiment.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("replan", help="every planner variant on a run's saved agents",
+                       description=replan.__doc__.split("\n\n")[0])
+    r.add_argument("run_dir", metavar="RUN_FOLDER")
+    r.add_argument("--episodes", type=int, default=20, help="episodes per agent and variant")
+    r.add_argument("--jobs", type=int, default=0, help="parallel processes (default: cores)")
+    b = sub.add_parser("bench", help="the hot paths and the training loop",
+                       description=bench.__doc__)
+    b.add_argument("--quick", action="store_true", help="a few seconds, with a tiny network")
+    b.add_argument("--out", default="bench.json", help="the JSON file (default: bench.json)")
+    rep = sub.add_parser("report", help="redraw a run's figures and summary.md",
+                         description=report.__doc__.split("\n\n")[0])
+    rep.add_argument("run_dir", metavar="RUN_FOLDER")
+    a = p.parse_args(argv)
+    if a.command == "replan":
+        if a.episodes < 1 or a.jobs < 0:
+            raise SystemExit(_fail("replan needs --episodes >= 1 and --jobs >= 0"))
+        return replan(a.run_dir, a.episodes, a.jobs)
+    if a.command == "bench":
+        return bench(a.quick, a.out)
+    return report(a.run_dir)
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["replan"]:
-        if len(argv) != 2:
-            raise SystemExit(_fail("usage: run.py replan RUN_FOLDER"))
-        return replan(argv[1])
-    if argv[:1] == ["bench"]:
-        extra = [x for x in argv[1:] if x != "--quick"]
-        if extra:
-            raise SystemExit(_fail(f"bench takes only --quick, got {' '.join(extra)}"))
-        return bench("--quick" in argv)
+    if argv[:1] in (["replan"], ["bench"], ["report"]):
+        return run_command(argv)
     s, out = parse_settings(argv)
     return run_experiment(s, out)
 

@@ -136,31 +136,6 @@ def test_bad_input_is_a_one_line_error(args, message):
     assert len(lines) == 1 and lines[0].startswith("run.py: error: ") and message in lines[0]
 
 
-def test_replan_evaluates_every_variant_on_the_saved_agents(quick_run):
-    out, _ = quick_run
-    assert run.replan(str(out), episodes=2, jobs=1) == 0
-    text = (out / "replan.md").read_text()
-    for variant in run.PLANNERS:
-        assert f"| {variant} |" in text
-
-
-def test_bench_quick_writes_every_promised_measurement(tmp_path):
-    """`python run.py bench --quick` writes one flat bench.json with the keys the
-    Performance section reads (no timing is asserted: timings belong to the benchmark)."""
-    out = tmp_path / "bench.json"
-    assert run.bench(quick=True, out_path=str(out)) == 0
-    r = json.loads(out.read_text())
-    keys = ["updates_per_s", "steps_per_s", "sgemm_gflops", "sgemm_gflops_1thread_rows32",
-            "sgemm_gflops_1thread_rows4096", "dp_ms_per_iter_N500", "dp_iters_N500", "dp_paper_ms_per_iter_N500",
-            "act_ms_N500", "act_ms_default_N500", "parallel_speedup", "blas", "cpu_stolen"]
-    for n in (250, 500):
-        keys += [f"preplan_s_N{n}", f"preplan_gflops_N{n}", f"preplan_peak_mb_N{n}"]
-    assert set(keys) <= set(r)
-    assert all(np.isfinite(v) and v > 0 for k, v in r.items()
-               if isinstance(v, float) and "peak" not in k and k != "cpu_stolen")
-    assert r["cpu_stolen"] is None or 0 <= r["cpu_stolen"] <= 1
-
-
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_an_interrupted_run_keeps_what_it_measured(tmp_path, sig):
     """Stopped (kill, or Ctrl-C, even from a shell that started it ignoring SIGINT) once
@@ -184,10 +159,3 @@ def test_an_interrupted_run_keeps_what_it_measured(tmp_path, sig):
     assert len((out / "metrics.csv").read_text().splitlines()) > 1
     assert "interrupted" in (out / "summary.md").read_text()
     assert (out / "external_return.png").exists()
-
-
-def test_stolen_cpu_time_is_the_share_of_steal_between_two_readings():
-    assert run._stolen((10, 1000), (40, 1300)) == pytest.approx(0.1)
-    assert run._stolen(None, (40, 1300)) is None and run._stolen((10, 1000), (10, 1000)) is None
-    reading = run._cpu_times()
-    assert reading is None or 0 <= reading[0] <= reading[1]
