@@ -17,21 +17,41 @@ processes.
 """
 import argparse
 import csv
+import itertools
 import json
+import multiprocessing
 import os
 import platform
-import queue
+import re
+import shutil
 import signal
 import sys
+import threading
 import time
+import traceback
 import warnings
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields, replace
+from importlib.metadata import version
+from importlib.util import find_spec
 from multiprocessing import get_context
 
+import gymnasium as gym
 import numpy as np
 
-ENVS = {"cartpole": "CartPole-v1", "mountaincar": "MountainCar-v0"}
+from gcplan import Agent, Config, dqn_episode, dqn_evaluate, gc_evaluate, goal_episode, goal_scale
+from planner import Planner, pair_values, plan_episode
+from replay import ReplayBuffer
+
+
+
+class _Envs(dict):
+    def __missing__(self, name):  # any other gymnasium id runs under its own name
+        return name
+
+
+ENVS = _Envs(cartpole="CartPole-v1", mountaincar="MountainCar-v0")
 METRICS = ("gc_return", "external_return", "gc_value_true", "gc_value_est",
            "ext_value_true", "ext_value_est")
 
@@ -42,7 +62,7 @@ class Settings:
     env: str = "cartpole"
     steps: int = 50_000          # environment steps (= updates) per method and seed
     eval_every: int = 5_000      # evaluate after every this many steps
-    seeds: int = 3               # seeds 0 .. seeds-1 (the paper: 5)
+    seeds: tuple = (0, 1, 2)     # the seed numbers (the paper: 5 seeds)
     jobs: int = 0                # parallel processes; 0 = number of cores
     waypoints: int = 1000        # N, waypoints sampled from the replay buffer (Sec. 4.2)
     plan_episodes: int = 10      # planner and baseline episodes per evaluation
@@ -72,14 +92,6 @@ PLANNERS = {  # the planner variants of --planner, --ablation and `replan` (Conf
                                       plan_pessimistic=True),  # + the min selects, too
 }
 
-_queue = None  # where a worker sends progress and rows; set in each worker process
-
-
-def _send(kind, **message):
-    if _queue is not None:
-        _queue.put((kind, message))
-
-
 # ---- one seed ------------------------------------------------------------------------
 
 def methods_of(s):
@@ -94,9 +106,6 @@ def run_method(spec):
     """Train and evaluate one method for one seed, saving a goal-conditioned agent;
     returns the metric rows {seed, method, step, metric, value}. Deterministic in the
     seed: spec = {"settings": asdict(Settings), "seed": int, "method": str, "out": folder}."""
-    import gymnasium as gym
-    from gcplan import goal_scale, Config
-
     s, seed = Settings(**spec["settings"]), spec["seed"]
     delta = goal_scale(gym.make(ENVS[s.env]), np.random.default_rng([seed, 0]),
                        Config().delta_steps)
@@ -343,14 +352,56 @@ def _fail(message):
     return 2
 
 
+def _seeds(text):
+    """--seeds: a count (5: seeds 0-4), a range (5-9) or a list (3,7) of seed numbers."""
+    if re.fullmatch(r"\d+", text) and int(text) > 0:
+        return tuple(range(int(text)))
+    if m := re.fullmatch(r"(\d+)-(\d+)", text):
+        if int(m[1]) <= int(m[2]):
+            return tuple(range(int(m[1]), int(m[2]) + 1))
+    elif re.fullmatch(r"\d+(,\d+)+", text):
+        seeds = tuple(int(x) for x in text.split(","))
+        if len(set(seeds)) == len(seeds):
+            return seeds
+    raise argparse.ArgumentTypeError(f"give a count (5), a range (5-9) or a list (3,7) of "
+                                     f"distinct seeds, got {text!r}")
+
+
+def _env_error(name):
+    """Why the gymnasium id `name` cannot run here, or None: the agent needs a flat Box
+    observation and Discrete actions 0..n-1."""
+    if name not in gym.registry:
+        # Which ids fit is known only by making each env: the cheap classic-control ones.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # e.g. that CartPole-v0 is out of date
+            fit = [k for k, spec in gym.registry.items()
+                   if "classic_control" in str(spec.entry_point) and _env_error(k) is None]
+        return (f"unknown environment {name!r}; choose from {', '.join(ENVS)} or a registered "
+                f"gymnasium id with a Box observation and Discrete actions (e.g. "
+                f"{', '.join(fit)}) (or bench, replan)")
+    try:
+        env = gym.make(name)
+    except Exception as e:  # e.g. a missing optional dependency of gymnasium
+        return f"cannot make {name}: {str(e).splitlines()[0] if str(e) else repr(e)}"
+    obs, act = env.observation_space, env.action_space
+    if not (isinstance(obs, gym.spaces.Box) and len(obs.shape) == 1):
+        return f"{name} has the observation space {obs}; run.py needs a flat Box"
+    if not (isinstance(act, gym.spaces.Discrete) and act.start == 0):
+        return f"{name} has the action space {act}; run.py needs Discrete actions"
+    return None
+
+
 def parse_settings(argv):
-    """Settings from the command line: the environment's preset, then --quick, then flags."""
+    """Settings from the command line: the environment's preset, then --quick, then flags;
+    the run folder (created, empty) and the Dask scheduler's address or None."""
     p = _Parser(description=__doc__.split("\n\n")[0])
-    p.add_argument("env", help="cartpole | mountaincar")
+    p.add_argument("env", help="cartpole | mountaincar | a gymnasium id, e.g. Acrobot-v1")
     p.add_argument("--steps", type=int, help="environment steps per method and seed")
     p.add_argument("--eval-every", type=int, help="steps between evaluations")
-    p.add_argument("--seeds", type=int, help="number of seeds (paper: 5)")
+    p.add_argument("--seeds", type=_seeds, help="5 (seeds 0-4), 5-9 or 3,7 (paper: 5 seeds)")
     p.add_argument("--jobs", type=int, help="parallel processes (default: cores)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the jobs on the Dask cluster at ADDRESS (pip install distributed)")
     p.add_argument("--waypoints", type=int, help="N, waypoints per plan (paper: 1000)")
     p.add_argument("--plan-episodes", type=int, help="planner/baseline episodes per evaluation")
     p.add_argument("--gc-episodes", type=int, help="goal episodes per evaluation")
@@ -364,33 +415,63 @@ def parse_settings(argv):
     p.add_argument("--chain", action="store_true", default=None,
                    help="after reaching a goal, go on from there instead of resetting")
     p.add_argument("--quick", action="store_true", help="a tiny run of the same code path")
-    p.add_argument("--out", help="output folder (default runs/<env>/<timestamp>)")
+    p.add_argument("--out", help="a new or empty output folder (default runs/<env>/<time>)")
     a = p.parse_args(argv)
-    if a.env not in ENVS:
-        raise SystemExit(_fail(f"unknown environment {a.env!r}; choose from "
-                               f"{', '.join(ENVS)} (or bench, replan)"))
-    s = replace(Settings(env=a.env), **{**PRESETS[a.env], **(QUICK if a.quick else {})})
+    if a.env not in ENVS and (error := _env_error(a.env)):
+        raise SystemExit(_fail(error))
+    preset = PRESETS.get(a.env, PRESETS["cartpole"])  # other ids: the paper's defaults
+    s = replace(Settings(env=a.env), **{**preset, **(QUICK if a.quick else {})})
     given = {f.name: getattr(a, f.name) for f in fields(Settings)
              if getattr(a, f.name, None) is not None and f.name != "env"}
     s = replace(s, **given)
+    if isinstance(s.seeds, int):  # a preset's count
+        s = replace(s, seeds=tuple(range(s.seeds)))
     if a.eval_every is None:  # a preset's interval never exceeds the steps asked for
         s = replace(s, eval_every=min(s.eval_every, s.steps))
-    for name in ("steps", "eval_every", "seeds", "waypoints", "plan_episodes", "gc_episodes"):
+    for name in ("steps", "eval_every", "waypoints", "plan_episodes", "gc_episodes"):
         if getattr(s, name) < 1:
             raise SystemExit(_fail(f"--{name.replace('_', '-')} must be positive, got {getattr(s, name)}"))
     if s.jobs < 0:
         raise SystemExit(_fail(f"--jobs must not be negative, got {s.jobs}"))
     if s.eval_every > s.steps:
         raise SystemExit(_fail(f"--eval-every ({s.eval_every}) is larger than --steps ({s.steps})"))
-    out = a.out or os.path.join("runs", a.env, time.strftime("%Y%m%d-%H%M%S"))
+    if a.scheduler is not None and find_spec("distributed") is None:
+        raise SystemExit(_fail("--scheduler needs Dask: pip install distributed"))
+    if a.out == "":
+        raise SystemExit(_fail("--out must name a folder"))
+    out = a.out or os.path.join("runs", a.env.replace("/", "_"))
     try:
+        out = out if a.out else _new_folder(out)
         os.makedirs(out, exist_ok=True)
+        if os.listdir(out):
+            raise SystemExit(_fail(f"output folder {out!r} is not empty: give a new one with --out"))
         probe = os.path.join(out, ".write-test")
         open(probe, "w").close()
         os.remove(probe)
     except OSError as e:
         raise SystemExit(_fail(f"output folder {out!r} is not writable: {e.strerror or e}"))
-    return s, out
+    return s, out, a.scheduler
+
+
+def _new_folder(parent):
+    """A new folder in parent named by the time, with -2, -3, ... if other runs took it."""
+    os.makedirs(parent, exist_ok=True)
+    stamp = os.path.join(parent, time.strftime("%Y%m%d-%H%M%S"))
+    for path in itertools.chain([stamp], (f"{stamp}-{n}" for n in itertools.count(2))):
+        try:
+            os.mkdir(path)  # atomic: of two runs in the same second, one gets the next name
+            return path
+        except FileExistsError:
+            pass
+
+
+def _labelled(rows):
+    """The returns of one evaluation, each after the method or planner it belongs to."""
+    by_method = {}
+    for r in rows:
+        if r["metric"] in ("external_return", "gc_return"):
+            by_method.setdefault(r["method"], []).append(f"{r['metric']} {r['value']:.4g}")
+    return "; ".join(f"{method} {' '.join(values)}" for method, values in by_method.items())
 
 
 class Progress:
@@ -398,37 +479,31 @@ class Progress:
     line per finished evaluation."""
 
     def __init__(self, stream=sys.stdout):
-        self.stream, self.lines, self.drawn = stream, {}, 0
+        self.stream, self.lines, self.latest, self.drawn = stream, {}, {}, 0
         self.tty = stream.isatty()
 
-    def update(self, m):
+    def update(self, key, m):
         eta = (m["total"] - m["step"]) / max(m["sps"], 1e-9)
-        latest = "  ".join(f"{k} {v:.3g}" for k, v in m["latest"].items()
-                           if k in ("external_return", "gc_return"))
-        self.lines[(m["seed"], m["method"])] = (
-            f"seed {m['seed']}  {m['method']:<14} {m['step']:>7}/{m['total']}"
-            f"  {m['sps']:6.0f} steps/s  ETA {eta / 60:5.1f} min  {latest}")
+        self.lines[key] = (f"seed {m['seed']}  {m['method']:<14} {m['step']:>7}/{m['total']}"
+                           f"  {m['sps']:6.0f} steps/s  ETA {eta / 60:5.1f} min  "
+                           f"{self.latest.get(key, '')}")
         if self.tty:
             self.stream.write("\x1b[F" * self.drawn)
-            for key in sorted(self.lines):
-                self.stream.write("\x1b[2K" + self.lines[key] + "\n")
+            for k in sorted(self.lines):
+                self.stream.write("\x1b[2K" + self.lines[k] + "\n")
             self.drawn = len(self.lines)
             self.stream.flush()
 
-    def evaluated(self, rows):
+    def evaluated(self, key, rows):
+        self.latest[key] = _labelled(rows)
         if not self.tty and rows:
-            r = rows[0]
-            values = "  ".join(f"{x['metric']} {x['value']:.4g}" for x in rows
-                               if x["metric"] in ("external_return", "gc_return"))
-            print(f"seed {r['seed']}  {r['method']:<14} step {r['step']:>7}  {values}",
+            print(f"seed {key[0]}  {key[1]:<14} step {rows[0]['step']:>7}  {self.latest[key]}",
                   file=self.stream, flush=True)
 
 
 def _versions():
-    import gymnasium
-    import matplotlib
     return {"python": platform.python_version(), "numpy": np.__version__,
-            "gymnasium": gymnasium.__version__, "matplotlib": matplotlib.__version__,
+            "gymnasium": gym.__version__, "matplotlib": version("matplotlib"),
             "platform": platform.platform()}
 
 
@@ -438,109 +513,233 @@ def _set_blas_threads(n):
         os.environ[var] = str(n)
 
 
-def _task_process(spec, q):
-    """A worker process: run_method, its rows and progress sent on q, then "done" or
-    "failed". Ctrl-C is left to the main process, which ends the workers itself."""
-    global _queue
+def _write_atomic(path, text):
+    """Write a file whole or not at all: a kill mid-write leaves the previous version."""
+    with open(path + ".tmp", "w") as f:
+        f.write(text)
+    os.replace(path + ".tmp", path)
+
+
+# ---- where the jobs run: local processes or a Dask cluster ----------------------------
+
+def _worker_init(parent):
+    """A local worker process: Ctrl-C is the main process's to handle, and the worker
+    ends when the main process is gone (SIGKILL, a closed terminal), for it would go on
+    training and rewriting the run's agents after metrics.csv has stopped."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _queue = q
-    key = {"seed": spec["seed"], "method": spec["method"]}
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+    threading.Thread(target=watch, daemon=True).start()
+
+
+@contextmanager
+def make_executor(jobs, scheduler=None, threads=1):
+    """A concurrent.futures.Executor for independent jobs: `jobs` fresh local processes
+    with `threads` BLAS threads each, or the Dask cluster at the address `scheduler`
+    (whose workers need this folder on their path and the run folder on a shared disk)."""
+    if scheduler:
+        import distributed  # optional (not in requirements.txt): only a cluster run needs it
+        try:
+            client = distributed.Client(scheduler, timeout=20)
+        except (OSError, ValueError) as e:
+            raise SystemExit(_fail(f"cannot reach the Dask scheduler {scheduler!r}: {e}"))
+        with client:
+            yield client.get_executor()
+        return
+    _set_blas_threads(threads)
+    with ProcessPoolExecutor(jobs, mp_context=get_context("spawn"), initializer=_worker_init,
+                             initargs=(os.getpid(),)) as pool:
+        yield pool
+
+
+# ---- one (seed, method) job, reporting through files in the run folder ------------------
+
+JOBS = ".jobs"  # the run folder's subfolder where running jobs leave rows and progress
+_job = threading.local()  # the job this thread runs (a Dask worker runs several at once)
+
+
+def _send(kind, **message):
+    """A job's new metric rows ("rows") or its progress ("progress"), from train_method."""
+    report = getattr(_job, "report", None)
+    if report is not None:
+        report(kind, message)
+
+
+class _Stopped(Exception):
+    """The run was interrupted: a job that runs on a cluster ends at its next report."""
+
+
+def _job_files(out, seed, method):
+    base = os.path.join(out, JOBS, f"seed{seed}_{method}")
+    return base + ".rows", base + ".progress"
+
+
+def run_job(spec):
+    """One (seed, method) job, wherever it runs: run_method, with its rows appended to
+    its own file in the run folder as each evaluation finishes and its progress rewritten
+    beside them, for the main process to read. Returns None, or the traceback of the
+    exception that ended the job: one job's failure does not end the others."""
+    rows_path, progress_path = _job_files(spec["out"], spec["seed"], spec["method"])
+    stop_path = os.path.join(spec["out"], JOBS, "stop")
+
+    def report(kind, message):
+        if os.path.exists(stop_path):
+            raise _Stopped
+        if kind == "rows":
+            with open(rows_path, "a") as f:
+                f.write(json.dumps(message["rows"]) + "\n")
+        else:
+            _write_atomic(progress_path, json.dumps(message))
+
+    _job.report = report
     try:
         run_method(spec)
-        q.put(("done", key))
-    except Exception as e:  # reported by the main process, which keeps what was measured
-        q.put(("failed", {**key, "error": repr(e)}))
+    except _Stopped:
+        pass
+    except Exception:
+        return traceback.format_exc()
+    finally:
+        _job.report = None
 
 
-def _interrupt(signum, frame):
-    """Ctrl-C or `kill`: end the run as an interruption that keeps what was measured."""
-    raise KeyboardInterrupt
+def _new_lines(path, offset):
+    """The complete lines written to path after byte `offset`, and the offset after them."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(offset)
+            data = f.read()
+    except FileNotFoundError:
+        return [], offset
+    end = data.rfind(b"\n") + 1
+    return data[:end].decode().splitlines(), offset + end
 
 
-def run_experiment(s, out):
-    """Run every (seed, method) in parallel processes (at most `jobs` at a time, the
-    goal-conditioned agents, which take longest, first), writing metrics.csv as
-    evaluations finish; figures and summary.md are drawn from whatever was measured,
-    also after Ctrl-C or a failed task."""
+# ---- the experiment ----------------------------------------------------------------------
+
+def run_experiment(s, out, scheduler=None):
+    """Run every (seed, method) job on an executor (make_executor: at most s.jobs local
+    processes, or the Dask cluster at `scheduler`; the goal-conditioned agents, which take
+    longest, first), writing metrics.csv as evaluations finish. Figures and summary.md are
+    drawn from whatever was measured, also after an interruption or failed jobs. Returns
+    the exit code: 128 + the signal if interrupted, 1 if a job failed, else 0."""
     methods = methods_of(s)
     tasks = [{"settings": asdict(s), "seed": seed, "method": m, "out": out}
-             for m in sorted(methods, key=lambda m: m == "dqn") for seed in range(s.seeds)]
+             for m in sorted(methods, key=lambda m: m == "dqn") for seed in s.seeds]
     jobs = min(s.jobs or os.cpu_count() or 1, len(tasks))
-    blas_threads = max(1, (os.cpu_count() or 1) // jobs)
-    config = {"settings": asdict(s), "seeds": list(range(s.seeds)), "jobs": jobs,
-              "blas_threads": blas_threads,
-              "gcplan.Config": {m: asdict(make_config(s, m)) for m in methods},
-              "versions": _versions(), "command": sys.argv, "started": time.strftime("%c")}
-    with open(os.path.join(out, "config.json"), "w") as f:
-        json.dump(config, f, indent=2)
-    metrics_path = os.path.join(out, "metrics.csv")
-    _set_blas_threads(blas_threads)
-    for sig in (signal.SIGINT, signal.SIGTERM):  # also where a shell started us ignoring SIGINT
-        signal.signal(sig, _interrupt)
-    ctx = get_context("spawn")
-    q = ctx.Queue()
-    progress, t0, interrupted, failure = Progress(), time.time(), False, None
-    running = {}
-    with open(metrics_path, "w", newline="") as f:
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    stopped = []  # the signals received: the run ends as an interruption, keeping its rows
+    handlers = {sig: signal.signal(sig, lambda signum, frame: stopped.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        config = {"settings": asdict(s), "seeds": list(s.seeds), "scheduler": scheduler,
+                  "jobs": None if scheduler else jobs, "blas_threads": None if scheduler else threads,
+                  "gcplan.Config": {m: asdict(make_config(s, m)) for m in methods},
+                  "versions": _versions(), "command": sys.argv, "started": time.strftime("%c")}
+        _write_atomic(os.path.join(out, "config.json"), json.dumps(config, indent=2))
+        t0 = time.time()
+        failed = _run_jobs(tasks, out, make_executor(jobs, scheduler, threads), stopped)
+        config.update(wall_seconds=round(time.time() - t0, 1), interrupted=bool(stopped))
+        return _write_results(s, out, config, failed, stopped)
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
+def _run_jobs(tasks, out, executor, stopped):
+    """Submit every task to the executor and copy the rows the jobs write to metrics.csv,
+    showing their progress, until all have ended or a signal came (`stopped`); then the
+    jobs not started are cancelled and the running ones ended. Returns the failed jobs as
+    (seed, method, traceback)."""
+    keys = [(spec["seed"], spec["method"]) for spec in tasks]
+    offsets, shown, progress, failed = dict.fromkeys(keys, 0), {}, Progress(), []
+    os.makedirs(os.path.join(out, JOBS))
+    with open(os.path.join(out, "metrics.csv"), "w", newline="") as f, executor as pool:
         writer = csv.DictWriter(f, ["seed", "method", "step", "metric", "value"])
         writer.writeheader()
 
-        def drain(timeout):
-            nonlocal failure
-            try:
-                while True:
-                    kind, m = q.get(timeout=timeout)
-                    timeout = 0
-                    if kind == "rows":
-                        writer.writerows(m["rows"])
-                        f.flush()
-                        progress.evaluated(m["rows"])
-                    elif kind == "progress":
-                        progress.update(m)
-                    else:
-                        running.pop((m["seed"], m["method"])).join()
-                        failure = failure or (m["error"] if kind == "failed" else None)
-            except queue.Empty:
-                pass
+        def collect(show=True):  # what the jobs have written since the last call
+            for key in keys:
+                rows_path, progress_path = _job_files(out, *key)
+                lines, offsets[key] = _new_lines(rows_path, offsets[key])
+                for rows in map(json.loads, lines):
+                    writer.writerows(rows)
+                    f.flush()
+                    if show:
+                        progress.evaluated(key, rows)
+                try:
+                    with open(progress_path) as p:
+                        text = p.read()
+                except FileNotFoundError:
+                    continue
+                if show and text != shown.get(key):
+                    shown[key] = text
+                    progress.update(key, json.loads(text))
 
+        futures = {pool.submit(run_job, spec): key for spec, key in zip(tasks, keys)}
+        pending = set(futures)
         try:
-            while tasks or running:
-                while tasks and len(running) < jobs:
-                    spec = tasks.pop(0)
-                    key = (spec["seed"], spec["method"])
-                    running[key] = ctx.Process(target=_task_process, args=(spec, q))
-                    running[key].start()
-                drain(0.2)
-                for key, p in list(running.items()):
-                    if p.exitcode is not None and p.exitcode != 0:  # died without a word
-                        running.pop(key)
-                        failure = failure or f"seed {key[0]} {key[1]} exited with code {p.exitcode}"
-        except KeyboardInterrupt:
-            interrupted = True
-            for p in running.values():
-                p.terminate()
-            drain(0.5)
-    wall = time.time() - t0
-    table = read_metrics(metrics_path)
-    config.update(wall_seconds=round(wall, 1), interrupted=interrupted,
-                  failed=failure)
-    with open(os.path.join(out, "config.json"), "w") as f:
-        json.dump(config, f, indent=2)
-    if not table:
+            while pending and not stopped:
+                done, pending = wait(pending, timeout=0.2)
+                collect()
+                for future in done:
+                    error = None if stopped else _error(future)  # a worker ended by the signal
+                    if error:
+                        failed.append((*futures[future], error))
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a second Ctrl-C
+                signal.signal(sig, signal.SIG_IGN)  # must not cut writing what was measured
+            if pending:
+                for future in pending:
+                    future.cancel()
+                open(os.path.join(out, JOBS, "stop"), "w").close()  # seen at a job's next report
+                if isinstance(pool, ProcessPoolExecutor):  # local jobs end at once
+                    for p in multiprocessing.active_children():
+                        p.terminate()
+        collect(show=False)
+        on_cluster = not isinstance(pool, ProcessPoolExecutor)
+    if not (pending and on_cluster):  # jobs still running on a cluster must see the stop file
+        shutil.rmtree(os.path.join(out, JOBS))
+    return failed
+
+
+def _error(future):
+    """None for a job that ended well, else its traceback."""
+    try:
+        return future.result()
+    except Exception as e:  # the worker process died, or the cluster lost the job
+        return "".join(traceback.format_exception(e))
+
+
+def _write_results(s, out, config, failed, stopped):
+    """config.json, errors.log, the figures and summary.md from metrics.csv; the exit code."""
+    failures = [f"seed {seed} {method}: {error.strip().splitlines()[-1]}"
+                for seed, method, error in failed]
+    if failed:
+        with open(os.path.join(out, "errors.log"), "w") as log:
+            log.writelines(f"seed {seed} {method} failed:\n{error}\n" for seed, method, error in failed)
+    config["failed"] = failures
+    _write_atomic(os.path.join(out, "config.json"), json.dumps(config, indent=2))
+    code = 128 + stopped[0] if stopped else 1 if failed else 0
+    table = read_metrics(os.path.join(out, "metrics.csv"))
+    if table:
+        figures = draw_figures(table, out, s.env)
+        status = ("interrupted, " if stopped else "") + (f"{len(failed)} failed, " if failed else "")
+        text = (f"# {ENVS[s.env]}: {len(s.seeds)} seeds x {s.steps} steps "
+                f"({status}{config['wall_seconds'] / 60:.1f} min)\n\n" + summarize(table))
+        if failures:
+            text += "\nFailed jobs (tracebacks in errors.log):\n\n" + "".join(f"- {x}\n" for x in failures)
+        _write_atomic(os.path.join(out, "summary.md"), text)
+        print("\n" + text)
+        print(f"results in {out}: metrics.csv, config.json, summary.md, {', '.join(figures)}")
+    else:
         print(f"\nnothing was measured; see {out}")
-        return 1 if failure or interrupted else 0
-    figures = draw_figures(table, out, s.env)
-    summary = summarize(table)
-    status = "interrupted, " if interrupted else ("failed, " if failure else "")
-    header = f"# {ENVS[s.env]}: {s.seeds} seeds x {s.steps} steps ({status}{wall / 60:.1f} min)\n\n"
-    with open(os.path.join(out, "summary.md"), "w") as f:
-        f.write(header + summary)
-    print("\n" + header + summary)
-    print(f"results in {out}: metrics.csv, config.json, summary.md, {', '.join(figures)}")
-    if failure:
-        print(f"run.py: error: a seed failed: {failure}", file=sys.stderr)
-        return 1
-    return 130 if interrupted else 0
+    for line in failures:
+        print(f"run.py: error: {line} (traceback in {os.path.join(out, 'errors.log')})",
+              file=sys.stderr)
+    return code
 
 
 # ---- python run.py replan RUN: the planner variants on the saved agents ------------------
@@ -803,9 +1002,11 @@ def main(argv=None):
         if extra:
             raise SystemExit(_fail(f"bench takes only --quick, got {' '.join(extra)}"))
         return bench("--quick" in argv)
-    s, out = parse_settings(argv)
-    return run_experiment(s, out)
+    s, out, scheduler = parse_settings(argv)
+    return run_experiment(s, out, scheduler)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # As the module `run`: a cluster pickles the jobs by reference to it, not to __main__.
+    import run
+    sys.exit(run.main())

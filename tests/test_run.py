@@ -1,17 +1,22 @@
 """Smoke test of run.py: a --quick run writes every promised file with the right content,
 saved agents plan again without retraining, a seed is deterministic, and bad input gets
 a one-line error with exit code 2."""
+import argparse
 import csv
+import io
 import json
 import os
 import signal
 import subprocess
 import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, replace
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from hypothesis import given, strategies as st
 
 import run
 from gcplan import Agent
@@ -121,9 +126,17 @@ def test_run_seed_is_deterministic(tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["pendulum"], "unknown environment 'pendulum'; choose from cartpole, mountaincar (or bench, replan)"),
+    (["pendulum"], "unknown environment 'pendulum'; choose from cartpole, mountaincar or a "
+                   "registered gymnasium id with a Box observation and Discrete actions (e.g. "
+                   "CartPole-v0, CartPole-v1, MountainCar-v0, Acrobot-v1) (or bench, replan)"),
+    (["Pendulum-v1"], "Pendulum-v1 has the action space Box(-2.0, 2.0, (1,), float32); "
+                      "run.py needs Discrete actions"),
     (["cartpole", "--steps", "0"], "--steps must be positive"),
-    (["cartpole", "--seeds", "-1"], "--seeds must be positive"),
+    (["cartpole", "--seeds", "-1"], "give a count (5), a range (5-9) or a list (3,7) of distinct seeds, got '-1'"),
+    (["cartpole", "--seeds", "0"], "got '0'"),
+    (["cartpole", "--seeds", "9-5"], "got '9-5'"),
+    (["cartpole", "--seeds", "3,3"], "got '3,3'"),
+    (["cartpole", "--out", ""], "--out must name a folder"),
     (["cartpole", "--waypoints", "0"], "--waypoints must be positive"),
     (["cartpole", "--steps", "100", "--eval-every", "200"], "--eval-every (200) is larger than --steps (100)"),
     (["cartpole", "--steps", "ten"], "invalid int value"),
@@ -134,6 +147,78 @@ def test_bad_input_is_a_one_line_error(args, message):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("run.py: error: ") and message in lines[0]
+
+
+def test_scheduler_without_dask_is_a_one_line_error(monkeypatch, capsys, tmp_path):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # as if not installed
+    with pytest.raises(SystemExit) as e:
+        run.parse_settings(["cartpole", "--scheduler", "tcp://host:8786", "--out", str(tmp_path / "x")])
+    assert e.value.code == 2 and not (tmp_path / "x").exists()
+    assert capsys.readouterr().err == "run.py: error: --scheduler needs Dask: pip install distributed\n"
+
+
+def test_a_used_run_folder_is_refused(quick_run):
+    """A second run into a finished run's folder would overwrite part of it and leave the
+    rest: it is refused, and nothing in the folder changes."""
+    out, _ = quick_run
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    proc = _run("cartpole", "--quick", "--seeds", "1", "--out", str(out))
+    assert proc.returncode == 2
+    assert proc.stderr == f"run.py: error: output folder {str(out)!r} is not empty: give a new one with --out\n"
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_default_run_folders_never_collide(tmp_path, monkeypatch):
+    """Runs started in the same second get folders of their own; an empty folder given
+    with --out is used."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(run.time, "strftime", lambda fmt, *t: "20260101-000000")
+    outs = [run.parse_settings(["cartpole"])[1] for _ in range(3)]
+    assert outs == [os.path.join("runs", "cartpole", "20260101-000000" + x) for x in ("", "-2", "-3")]
+    assert all(os.path.isdir(o) and not os.listdir(o) for o in outs)
+    (tmp_path / "empty").mkdir()
+    assert run.parse_settings(["cartpole", "--out", "empty"])[1] == "empty"
+
+
+@given(st.integers(1, 10_000), st.integers(0, 10_000), st.integers(0, 300),
+       st.lists(st.integers(0, 10_000), min_size=2, max_size=8, unique=True))
+def test_seeds_are_a_count_a_range_or_a_list(count, first, extra, listed):
+    assert run._seeds(str(count)) == tuple(range(count))
+    assert run._seeds(f"{first}-{first + extra}") == tuple(range(first, first + extra + 1))
+    assert run._seeds(",".join(map(str, listed))) == tuple(listed)
+    for bad in (f"{first + extra + 1}-{first}", f"{listed[0]},{listed[0]}", f"-{count}", "0",
+                f"{count}.5", f"{first},"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            run._seeds(bad)
+
+
+def test_another_gymnasium_env_runs_with_the_seeds_given(tmp_path):
+    """Acrobot-v1 (Box observation, 3 discrete actions, rewards -1 and 0) runs with the
+    paper's defaults; metrics.csv and config.json hold the seed numbers asked for."""
+    out = tmp_path / "acrobot"
+    proc = _run("Acrobot-v1", "--quick", "--seeds", "3,7", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    with open(out / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {(int(r["seed"]), r["method"]) for r in rows} == {
+        (seed, m) for seed in (3, 7) for m in ("planner", "planner:paper", "dqn")}
+    returns = [float(r["value"]) for r in rows if r["metric"] == "external_return"]
+    assert returns and all(-500 <= x <= 0 for x in returns)
+    config = json.loads((out / "config.json").read_text())
+    assert config["seeds"] == [3, 7] and config["settings"]["env"] == "Acrobot-v1"
+    agent, _ = Agent.load(out / "seed7_planner.npz")
+    assert agent.Q.online.sizes[-1] == 3
+    assert "Acrobot-v1: 2 seeds" in (out / "summary.md").read_text()
+
+
+def test_progress_names_the_method_of_every_number():
+    stream = io.StringIO()
+    rows = [dict(seed=4, method=m, step=300, metric=k, value=v) for m, k, v in (
+        ("planner", "external_return", 16.5), ("planner", "gc_return", 0.0098),
+        ("planner", "plan_seconds", 2.0), ("planner:paper", "external_return", 40.0))]
+    run.Progress(stream).evaluated((4, "planner"), rows)
+    assert stream.getvalue() == ("seed 4  planner        step     300  planner external_return 16.5 "
+                                 "gc_return 0.0098; planner:paper external_return 40\n")
 
 
 def test_replan_evaluates_every_variant_on_the_saved_agents(quick_run):
@@ -161,29 +246,154 @@ def test_bench_quick_writes_every_promised_measurement(tmp_path):
     assert r["cpu_stolen"] is None or 0 <= r["cpu_stolen"] <= 1
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_an_interrupted_run_keeps_what_it_measured(tmp_path, sig):
-    """Stopped (kill, or Ctrl-C, even from a shell that started it ignoring SIGINT) once
-    rows exist: the run ends the workers, marks config.json interrupted and still writes
-    the summary and figures from the rows measured; exit code 130."""
-    import time
-    out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "run.py"), "cartpole", "--quick",
-                             "--steps", "100000", "--eval-every", "100", "--out", str(out)],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+def _start(out, *args):
+    """A long run in a real process, started as a shell would start it in the background
+    (ignoring SIGINT), which Ctrl-C must still interrupt."""
+    return subprocess.Popen([sys.executable, os.path.join(ROOT, "run.py"), "cartpole", "--quick",
+                             "--steps", "100000", "--out", str(out), *args],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+
+
+def _wait_for(path, lines=1):
     deadline = time.time() + 120
-    while time.time() < deadline:
-        if (out / "metrics.csv").exists() and len((out / "metrics.csv").read_text().splitlines()) > 1:
-            break
-        time.sleep(0.2)
+    while not (path.exists() and len(path.read_text().splitlines()) >= lines):
+        assert time.time() < deadline, f"no {path} with {lines} lines"
+        time.sleep(0.1)
+
+
+def _descendants(pid):
+    """The processes below pid, from Linux's /proc."""
+    children = {}
+    for d in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            ppid = int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(d))
+    found, todo = [], [pid]
+    while todo:
+        found += children.get(todo[-1], [])
+        todo = todo[:-1] + children.get(todo[-1], [])
+    return found
+
+
+def _alive(pid):
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _all_end_within(pids, seconds):
+    deadline = time.time() + seconds
+    while any(map(_alive, pids)) and time.time() < deadline:
+        time.sleep(0.1)
+    return not any(map(_alive, pids))
+
+
+needs_proc = pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads Linux's /proc")
+
+
+@needs_proc
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_an_interrupted_run_keeps_what_it_measured(tmp_path, sig):
+    """Stopped (kill, Ctrl-C even from a shell that started it ignoring SIGINT, a closed
+    terminal) once rows exist: the run ends its workers, marks config.json interrupted and
+    still writes the summary and figures from the rows measured; exit code 128 + signal."""
+    out = tmp_path / "run"
+    proc = _start(out, "--eval-every", "100", "--jobs", "2")
+    _wait_for(out / "metrics.csv", 2)
+    workers = _descendants(proc.pid)
     proc.send_signal(sig)
-    assert proc.wait(timeout=60) == 130, proc.stderr.read()
+    assert proc.wait(timeout=60) == 128 + sig, proc.stderr.read()
+    assert workers and _all_end_within(workers, 5)
+    assert "Traceback" not in proc.stderr.read()
     config = json.loads((out / "config.json").read_text())
-    assert config["interrupted"] is True
+    assert config["interrupted"] is True and config["failed"] == []
     assert len((out / "metrics.csv").read_text().splitlines()) > 1
     assert "interrupted" in (out / "summary.md").read_text()
     assert (out / "external_return.png").exists()
+
+
+def test_a_second_ctrl_c_still_writes_what_was_measured(tmp_path):
+    out = tmp_path / "run"
+    proc = _start(out, "--eval-every", "100")
+    _wait_for(out / "metrics.csv", 2)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.4)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    assert "Traceback" not in proc.stderr.read()
+    assert json.loads((out / "config.json").read_text())["interrupted"] is True
+    assert "interrupted" in (out / "summary.md").read_text()
+    assert (out / "external_return.png").exists() and not (out / run.JOBS).exists()
+
+
+def test_ctrl_c_before_the_first_evaluation_exits_130(tmp_path):
+    out = tmp_path / "run"
+    proc = _start(out, "--eval-every", "100000")
+    _wait_for(out / "metrics.csv")  # the header: the jobs are submitted
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    assert "Traceback" not in proc.stderr.read()
+    assert json.loads((out / "config.json").read_text())["interrupted"] is True
+
+
+@needs_proc
+def test_killing_the_main_process_ends_its_workers(tmp_path):
+    """kill -9 (or a crash) of `python run.py`: no worker goes on training and rewriting
+    the run's agents; every process of the run is gone within 5 s."""
+    out = tmp_path / "run"
+    proc = _start(out, "--eval-every", "100", "--jobs", "2")
+    _wait_for(out / "metrics.csv", 2)
+    workers = _descendants(proc.pid)
+    proc.kill()
+    proc.wait(timeout=10)
+    assert len(workers) >= 2 and _all_end_within(workers, 5)
+
+
+def test_a_failed_job_fails_alone_with_its_traceback_logged(tmp_path, monkeypatch, capsys):
+    """An exception in one (seed, method) job (here a non-finite loss) ends that job only:
+    the others go on; errors.log holds its traceback, summary.md and config.json name it,
+    and the exit code is 1. (In threads, so that the job can be poisoned in this process.)"""
+    train = run.train_method
+
+    def poisoned(method, s, seed, delta, out):
+        if (seed, method) == (1, "planner"):
+            raise FloatingPointError("non-finite loss at step 7")
+        return train(method, s, seed, delta, out)
+    monkeypatch.setattr(run, "train_method", poisoned)
+    monkeypatch.setattr(run, "make_executor", lambda jobs, scheduler, threads: ThreadPoolExecutor(2))
+    s = replace(run.Settings(), **{**quick_settings(), "seeds": (0, 1), "steps": 300})
+    assert run.run_experiment(s, str(tmp_path)) == 1
+    with open(tmp_path / "metrics.csv", newline="") as f:
+        measured = {(int(r["seed"]), r["method"]) for r in csv.DictReader(f)}
+    assert measured == {(0, "planner"), (0, "planner:paper"), (0, "dqn"), (1, "dqn")}
+    line = "seed 1 planner: FloatingPointError: non-finite loss at step 7"
+    log = (tmp_path / "errors.log").read_text()
+    assert log.startswith("seed 1 planner failed:\nTraceback") and "in poisoned" in log
+    assert json.loads((tmp_path / "config.json").read_text())["failed"] == [line]
+    assert f"- {line}\n" in (tmp_path / "summary.md").read_text()
+    assert f"run.py: error: {line} (traceback in " in capsys.readouterr().err
+
+
+def test_a_run_on_a_dask_cluster_measures_what_a_local_run_does(quick_run):
+    distributed = pytest.importorskip("distributed")
+    local, _ = quick_run
+    out = local.parent / "dask"
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  protocol="tcp", dashboard_address=None) as cluster:
+        proc = _run("cartpole", "--quick", "--bias", "--ablation", "--scheduler",
+                    cluster.scheduler_address, "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "seed 1  planner_noclip step     600  planner_noclip external_return" in proc.stdout
+
+    def measured(folder):  # all but the wall times
+        with open(folder / "metrics.csv", newline="") as f:
+            return sorted(tuple(r.values()) for r in csv.DictReader(f) if r["metric"] != "plan_seconds")
+    assert measured(out) == measured(local) and len(measured(out)) > 100
+    assert json.loads((out / "config.json").read_text())["scheduler"] == cluster.scheduler_address
 
 
 def test_stolen_cpu_time_is_the_share_of_steal_between_two_readings():
