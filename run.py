@@ -543,7 +543,7 @@ def make_executor(jobs, scheduler=None, threads=1):
     if scheduler:
         import distributed  # optional (not in requirements.txt): only a cluster run needs it
         try:
-            client = distributed.Client(scheduler, timeout=20)
+            client = distributed.Client(scheduler, timeout=10)
         except (OSError, ValueError) as e:
             raise SystemExit(_fail(f"cannot reach the Dask scheduler {scheduler!r}: {e}"))
         with client:
@@ -634,13 +634,15 @@ def run_experiment(s, out, scheduler=None):
     handlers = {sig: signal.signal(sig, lambda signum, frame: stopped.append(signum))
                 for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
-        config = {"settings": asdict(s), "seeds": list(s.seeds), "scheduler": scheduler,
-                  "jobs": None if scheduler else jobs, "blas_threads": None if scheduler else threads,
-                  "gcplan.Config": {m: asdict(make_config(s, m)) for m in methods},
-                  "versions": _versions(), "command": sys.argv, "started": time.strftime("%c")}
-        _write_atomic(os.path.join(out, "config.json"), json.dumps(config, indent=2))
-        t0 = time.time()
-        failed = _run_jobs(tasks, out, make_executor(jobs, scheduler, threads), stopped)
+        with make_executor(jobs, scheduler, threads) as pool:
+            config = {"settings": asdict(s), "seeds": list(s.seeds), "scheduler": scheduler,
+                      "jobs": None if scheduler else jobs,
+                      "blas_threads": None if scheduler else threads,
+                      "gcplan.Config": {m: asdict(make_config(s, m)) for m in methods},
+                      "versions": _versions(), "command": sys.argv, "started": time.strftime("%c")}
+            _write_atomic(os.path.join(out, "config.json"), json.dumps(config, indent=2))
+            t0 = time.time()
+            failed = _run_jobs(tasks, out, pool, stopped)
         config.update(wall_seconds=round(time.time() - t0, 1), interrupted=bool(stopped))
         return _write_results(s, out, config, failed, stopped)
     finally:
@@ -648,15 +650,16 @@ def run_experiment(s, out, scheduler=None):
             signal.signal(sig, handler)
 
 
-def _run_jobs(tasks, out, executor, stopped):
-    """Submit every task to the executor and copy the rows the jobs write to metrics.csv,
+def _run_jobs(tasks, out, pool, stopped):
+    """Submit every task to the executor `pool` and copy the rows the jobs write to metrics.csv,
     showing their progress, until all have ended or a signal came (`stopped`); then the
     jobs not started are cancelled and the running ones ended. Returns the failed jobs as
     (seed, method, traceback)."""
     keys = [(spec["seed"], spec["method"]) for spec in tasks]
     offsets, shown, progress, failed = dict.fromkeys(keys, 0), {}, Progress(), []
+    local = isinstance(pool, ProcessPoolExecutor)
     os.makedirs(os.path.join(out, JOBS))
-    with open(os.path.join(out, "metrics.csv"), "w", newline="") as f, executor as pool:
+    with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
         writer = csv.DictWriter(f, ["seed", "method", "step", "metric", "value"])
         writer.writeheader()
 
@@ -695,12 +698,11 @@ def _run_jobs(tasks, out, executor, stopped):
                 for future in pending:
                     future.cancel()
                 open(os.path.join(out, JOBS, "stop"), "w").close()  # seen at a job's next report
-                if isinstance(pool, ProcessPoolExecutor):  # local jobs end at once
+                if local:  # local jobs end at once
                     for p in multiprocessing.active_children():
                         p.terminate()
         collect(show=False)
-        on_cluster = not isinstance(pool, ProcessPoolExecutor)
-    if not (pending and on_cluster):  # jobs still running on a cluster must see the stop file
+    if local or not pending:  # jobs still running on a cluster must see the stop file
         shutil.rmtree(os.path.join(out, JOBS))
     return failed
 
