@@ -17,6 +17,7 @@ processes.
 """
 import argparse
 import csv
+import glob
 import itertools
 import json
 import multiprocessing
@@ -26,8 +27,10 @@ import re
 import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
+import tracemalloc
 import traceback
 import warnings
 from concurrent.futures import ProcessPoolExecutor, wait
@@ -122,14 +125,12 @@ def run_seed(spec):
 def planner_config(cfg, name):
     """cfg with the planner fields (plan_*) of the variant PLANNERS[name], the others at
     their defaults."""
-    from gcplan import Config
     default = {f.name: getattr(Config(), f.name) for f in fields(Config) if f.name.startswith("plan_")}
     return replace(cfg, **{**default, **PLANNERS[name]})
 
 
 def make_config(s, method):
     """The gcplan.Config that `method` trains with under the settings s."""
-    from gcplan import Config
     paper_goals, clipped = method == "planner_paper", method != "planner_noclip"
     planner = {**PLANNERS[s.planner], **({} if clipped else {"plan_pessimistic": False})}
     return Config(hidden=tuple(s.hidden), clipped=clipped, **planner,
@@ -138,9 +139,6 @@ def make_config(s, method):
 
 def train_method(method, s, seed, delta, out):
     """Train one method for s.steps environment steps, evaluating every s.eval_every."""
-    import gymnasium as gym
-    from gcplan import Agent, dqn_episode, goal_episode
-    from replay import ReplayBuffer
 
     env, eval_env = gym.make(ENVS[s.env]), gym.make(ENVS[s.env])
     cfg = make_config(s, method)
@@ -184,8 +182,6 @@ def train_method(method, s, seed, delta, out):
 def evaluate(method, agent, buffer, env, delta, s, rng):
     """The evaluation of Sec. 4: returns ({method: metrics}, waypoints or None); with
     --ablation also a `planner:<variant>` entry for every planner of PLANNERS."""
-    from gcplan import dqn_evaluate, gc_evaluate
-    from planner import pair_values
 
     # Exploration (Sec. 5): how many training episodes ended in a terminal state
     # (MountainCar's flag, CartPole's fallen pole); the buffer holds min(buffer_size,
@@ -223,7 +219,6 @@ def plan_evaluate(agent, cfg, waypoints, reward_range, preplanned, env, seeds):
     seed, re-planning at every step (Sec. 4.2). Mean return, the discounted return and
     the planner's estimate V(s_0) of it (Sec. 4.3), whether the DP converged, and the
     seconds of the DP and the episodes."""
-    from planner import Planner, plan_episode
 
     t = time.perf_counter()
     with warnings.catch_warnings():
@@ -299,7 +294,7 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
 
 def draw_figures(table, out, env_name):
     """The paper's panels: mean over seeds with a +-1 std band, x = training steps."""
-    import matplotlib
+    import matplotlib  # here: pyplot takes 0.5 s to import, which every worker would pay
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -749,9 +744,6 @@ def _write_results(s, out, config, failed, stopped):
 def replan_one(task):
     """Evaluate one planner variant on one saved agent: mean return, the discounted
     return and the planner's estimate of it, and the time to pre-plan."""
-    import gymnasium as gym
-    from gcplan import Agent
-    from planner import Planner, plan_episode
 
     path, env_name, variant, episodes = task
     agent, arrays = Agent.load(path)
@@ -771,7 +763,6 @@ def replan_one(task):
 def replan(run_dir, episodes=20, jobs=0):
     """python run.py replan RUN: every planner variant on the final planner agents of a
     finished run (the same agents and waypoints for each variant), as replan.md."""
-    import glob
     paths = sorted(glob.glob(os.path.join(run_dir, "seed*_planner.npz")))
     if not paths:
         raise SystemExit(_fail(f"no seed*_planner.npz in {run_dir!r}: give a run's folder"))
@@ -816,9 +807,6 @@ def _timed(fn, repeats):
 
 
 def _bench_agent(seed=0):
-    import gymnasium as gym
-    from gcplan import Agent, Config, goal_scale
-    from replay import ReplayBuffer
 
     env = gym.make("CartPole-v1")
     rng = np.random.default_rng(seed)
@@ -827,7 +815,6 @@ def _bench_agent(seed=0):
 
 
 def _train_steps(env, agent, buffer, delta, rng, steps):
-    from gcplan import goal_episode
     done = 0
     while done < steps:
         done += goal_episode(env, agent, buffer, delta, rng, max_steps=steps - done)[0]
@@ -867,9 +854,6 @@ def bench_parallel(quick):
 def bench_planning(quick, agent_path):
     """Pre-plan (pairwise evaluation of the four networks), the DP and acting, against the
     sgemm rate of the network's widest layer measured here, in this process's threads."""
-    import tracemalloc
-    from gcplan import Agent
-    from planner import Planner, pair_values
 
     agent, arrays = Agent.load(agent_path)
     states = arrays["waypoints"]
@@ -919,7 +903,6 @@ def _in_process(fn, *args, threads=1, processes=1):
 
 def bench(quick, out_path="bench.json"):
     """python run.py bench: print one table and write bench.json (a flat object)."""
-    import tempfile
     cores = os.cpu_count() or 1
     stolen_before = _cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
