@@ -4,6 +4,7 @@
     python run.py mountaincar --bias       # with the maximisation-bias study of Sec. 4.3
     python run.py cartpole --ablation      # every planner variant on the same agents
     python run.py cartpole --quick         # a tiny run of the same code path
+    python run.py Acrobot-v1 --seeds 5-9   # another gymnasium id, seeds 5 to 9
 
 Every seed trains the goal-conditioned agent of Algorithm 1, evaluated by waypoint
 planning (Algorithm 2) as method `planner` (the variant --planner) and, on the same
@@ -12,8 +13,8 @@ agent, waypoints and start states, by the paper's planner as `planner:paper` (wi
 of Sec. 4.2 as `dqn`; with --bias also the agent without the TD3-style correction
 (Eq. 5 and Eq. 3 instead of Eq. 6 and Eq. 7) as `planner_noclip`; with the goal options
 of Sec. 5 (--goals, --chain) also the agent with the paper's goals as `planner_paper`.
-One method of one seed is one call `run_method(spec) -> rows`; they run in parallel
-processes.
+One method of one seed is one call `run_method(spec) -> rows`: a job, run on local
+processes (--jobs) or on a Dask cluster (--scheduler ADDRESS, `pip install distributed`).
 """
 import argparse
 import csv
@@ -575,8 +576,7 @@ def _job_files(out, seed, method):
 def run_job(spec):
     """One (seed, method) job, wherever it runs: run_method, with its rows appended to
     its own file in the run folder as each evaluation finishes and its progress rewritten
-    beside them, for the main process to read. Returns None, or the traceback of the
-    exception that ended the job: one job's failure does not end the others."""
+    beside them, for the main process to read."""
     rows_path, progress_path = _job_files(spec["out"], spec["seed"], spec["method"])
     stop_path = os.path.join(spec["out"], JOBS, "stop")
 
@@ -594,8 +594,6 @@ def run_job(spec):
         run_method(spec)
     except _Stopped:
         pass
-    except Exception:
-        return traceback.format_exc()
     finally:
         _job.report = None
 
@@ -703,11 +701,10 @@ def _run_jobs(tasks, out, pool, stopped):
 
 
 def _error(future):
-    """None for a job that ended well, else its traceback."""
-    try:
-        return future.result()
-    except Exception as e:  # the worker process died, or the cluster lost the job
-        return "".join(traceback.format_exception(e))
+    """None for a job that ended well, else the traceback of what ended it: an exception
+    in the job (with the worker's traceback), the worker's death, or the cluster's."""
+    e = future.exception()
+    return None if e is None else "".join(traceback.format_exception(e))
 
 
 def _write_results(s, out, config, failed, stopped):
