@@ -85,8 +85,16 @@ class Settings:
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
 
 
+# What `planner` trains with beyond the paper: the configuration measured best on CartPole
+# (RESULTS.md): half of the goals frontier goals, goal chaining, HER over the whole goal
+# episode and a quarter of the minibatch goals drawn uniformly from the buffer.
+BEYOND = dict(goals="mixed", chain=True, her_window=0, random_goals=0.25)
+# The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper).
+PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0,
+             planner="paper")
 PRESETS = {
-    "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3),
+    "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
+    # MountainCar keeps the paper's training until BEYOND is measured there (RESULTS.md)
     "mountaincar": dict(steps=100_000, eval_every=10_000, seeds=3),
 }
 QUICK = dict(steps=600, eval_every=300, seeds=2, waypoints=40, plan_episodes=2,
@@ -224,8 +232,9 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     preplanned = pair_values(agent, waypoints, waypoints, targets=agent.cfg.clipped)
     preplan_s = time.perf_counter() - t
     variants = {method: agent.cfg}
-    if method == "planner":  # the paper's planner always, every variant with --ablation
-        names = PLANNERS if s.ablation else ["paper"]
+    if method == "planner":  # every variant with --ablation; else the paper's planner, unless
+        # the run shows it already, on the paper's agents (planner_paper)
+        names = PLANNERS if s.ablation else ([] if beyond_paper(s) else ["paper"])
         variants.update({f"planner:{k}": planner_config(agent.cfg, k) for k in names})
     results = {}
     for name, cfg in variants.items():
@@ -455,7 +464,7 @@ def draw_figures(table, out, env_name):
         fig.savefig(os.path.join(out, name), dpi=80)
         plt.close(fig)
         written.append(name)
-    return written
+    return written + draw_calibration(table, out, env_name)
 
 
 def summarize(table):
@@ -594,8 +603,8 @@ def parse_settings(argv):
     p.add_argument("--ablation", action="store_true", default=None,
                    help="also evaluate every planner variant on the same agents")
     p.add_argument("--goals", choices=("local", "frontier", "mixed"),
-                   help="goal selection (default: local, the paper's)")
-    p.add_argument("--chain", action="store_true", default=None,
+                   help="goal selection of `planner` (the paper's: local)")
+    p.add_argument("--chain", action=argparse.BooleanOptionalAction, default=None,
                    help="after reaching a goal, go on from there instead of resetting")
     p.add_argument("--her-window", type=int, help="HER's K for `planner` (paper's setting: 10); "
                    "0: the whole goal episode")
@@ -603,13 +612,16 @@ def parse_settings(argv):
                    help="share of `planner`'s minibatch goals drawn uniformly from the buffer")
     p.add_argument("--spread", type=int, help="`planner`'s waypoints by farthest-point sampling "
                    "from this many buffer states (0: uniform, the paper)")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's setting alone: its goals, HER window and planner")
     p.add_argument("--quick", action="store_true", help="a tiny run of the same code path")
     p.add_argument("--out", help="a new or empty output folder (default runs/<env>/<time>)")
     a = p.parse_args(argv)
     if a.env not in ENVS and (error := _env_error(a.env)):
         raise SystemExit(_fail(error))
-    preset = PRESETS.get(a.env, PRESETS["cartpole"])  # other ids: the paper's defaults
-    s = replace(Settings(env=a.env), **{**preset, **(QUICK if a.quick else {})})
+    preset = PRESETS.get(a.env, dict(steps=50_000, eval_every=10_000, seeds=3))  # the paper's
+    s = replace(Settings(env=a.env), **{**preset, **(QUICK if a.quick else {}),
+                                        **(PAPER if a.paper else {})})
     given = {f.name: getattr(a, f.name) for f in fields(Settings)
              if getattr(a, f.name, None) is not None and f.name != "env"}
     s = replace(s, **given)
