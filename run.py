@@ -1,18 +1,20 @@
 """Reproduce the experiments of Sec. 4 (Figure 1 a-f) on CartPole-v1 and MountainCar-v0.
 
     python run.py cartpole                 # the default experiment (README: wall time)
+    python run.py cartpole --paper         # the paper's setting alone
     python run.py mountaincar --bias       # with the maximisation-bias study of Sec. 4.3
     python run.py cartpole --ablation      # every planner variant on the same agents
     python run.py cartpole --quick         # a tiny run of the same code path
     python run.py Acrobot-v1 --seeds 5-9   # another gymnasium id, seeds 5 to 9
 
-Every seed trains the goal-conditioned agent of Algorithm 1, evaluated by waypoint
-planning (Algorithm 2) as method `planner` (the variant --planner) and, on the same
-agent, waypoints and start states, by the paper's planner as `planner:paper` (with
---ablation by every variant of PLANNERS as `planner:<name>`); the standard-RL baseline
-of Sec. 4.2 as `dqn`; with --bias also the agent without the TD3-style correction
-(Eq. 5 and Eq. 3 instead of Eq. 6 and Eq. 7) as `planner_noclip`; with the goal options
-of Sec. 5 (--goals, --chain) also the agent with the paper's goals as `planner_paper`.
+Every seed trains the goal-conditioned agent of Algorithm 1 as method `planner`,
+evaluated by waypoint planning (Algorithm 2) with the variant --planner; the
+standard-RL baseline of Sec. 4.2 as `dqn`; with --bias also the agent without the
+TD3-style correction (Eq. 5 and Eq. 3 instead of Eq. 6 and Eq. 7) as `planner_noclip`.
+Where `planner` trains beyond the paper (CartPole's default: BEYOND), the paper's exact
+setting is trained beside it as `planner_paper`; otherwise the paper's planner plans on
+`planner`'s agent as `planner:paper` (with --ablation every variant of PLANNERS does,
+as `planner:<name>`).
 One method of one seed is one call `run_method(spec) -> rows`: a job, run on local
 processes (--jobs) or on a Dask cluster (--scheduler ADDRESS, `pip install distributed`).
 """

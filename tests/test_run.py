@@ -344,7 +344,8 @@ def test_a_failed_job_fails_alone_with_its_traceback_logged(tmp_path, monkeypatc
     assert run.run_experiment(s, str(tmp_path)) == 1
     with open(tmp_path / "metrics.csv", newline="") as f:
         measured = {(int(r["seed"]), r["method"]) for r in csv.DictReader(f)}
-    assert measured == {(0, "planner"), (0, "planner:paper"), (0, "dqn"), (1, "dqn")}
+    assert measured == {(0, "planner"), (0, "planner_paper"), (1, "planner_paper"), (0, "dqn"),
+                        (1, "dqn")}
     line = "seed 1 planner: FloatingPointError: non-finite loss at step 7"
     log = (tmp_path / "errors.log").read_text()
     assert log.startswith("seed 1 planner failed:\nTraceback") and "in poisoned" in log
