@@ -519,10 +519,11 @@ def _write_atomic(path, text):
 # ---- where the jobs run: local processes or a Dask cluster ----------------------------
 
 def _worker_init(parent):
-    """A local worker process: Ctrl-C is the main process's to handle, and the worker
-    ends when the main process is gone (SIGKILL, a closed terminal), for it would go on
-    training and rewriting the run's agents after metrics.csv has stopped."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    """A local worker process: Ctrl-C and a closed terminal are the main process's to
+    handle, and the worker ends when the main process is gone (SIGKILL, a crash), for it
+    would go on training and rewriting the run's agents after metrics.csv has stopped."""
+    for sig in (signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
 
     def watch():
         while os.getppid() == parent:
@@ -624,8 +625,10 @@ def run_experiment(s, out, scheduler=None):
     jobs = min(s.jobs or os.cpu_count() or 1, len(tasks))
     threads = max(1, (os.cpu_count() or 1) // jobs)
     stopped = []  # the signals received: the run ends as an interruption, keeping its rows
+    signals = [signal.SIGINT, signal.SIGTERM] + (  # SIGINT also where a shell had it ignored
+        [signal.SIGHUP] if signal.getsignal(signal.SIGHUP) != signal.SIG_IGN else [])  # nohup
     handlers = {sig: signal.signal(sig, lambda signum, frame: stopped.append(signum))
-                for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+                for sig in signals}
     try:
         with make_executor(jobs, scheduler, threads) as pool:
             config = {"settings": asdict(s), "seeds": list(s.seeds), "scheduler": scheduler,
