@@ -12,21 +12,27 @@ import warnings
 import numpy as np
 
 
-def _check_matrix(name, M, shape=None, usable=None):
-    """M as an array, if square (of `shape`) and finite on the `usable` pairs (default all)."""
-    M = np.asarray(M)
-    if M.ndim != 2 or M.shape[0] != M.shape[1] or M.size == 0 or (shape is not None and M.shape != shape):
-        want = f"{shape}" if shape is not None else "square (N, N) with N >= 1"
-        raise ValueError(f"{name} must be {want}, got shape {M.shape}")
-    if not np.all(np.isfinite(M if usable is None else M[usable])):
-        raise ValueError(f"{name} has non-finite entries")
-    return M
+# ---- the paper: the waypoint DP (Eq. 3, Eq. 7) and Algorithm 2 -------------------------
 
+def paper_iteration(R, V, R_target=None, V_target=None, tol=1e-6, max_iters=3000):
+    """Algorithm 2's pre-plan as in the paper: from v = 0, until no entry changes by more
+    than `tol` (at most `max_iters` sweeps),
 
-def usable_pairs(edges):
-    """The trusted pairs `edges`, except that a row with no trusted pair keeps all of its
-    pairs (a waypoint must always have a next one)."""
-    return edges | ~edges.any(axis=-1, keepdims=True)
+        j    = argmax_j R[i, j] + V[i, j] v[j]       (Eq. 3: select with the online values)
+        v[i] = R~[i, j] + V~[i, j] v[j]              (Eq. 7: evaluate with the min)
+
+    with R~ = min(R, R'), V~ = min(V, V') given the targets R' = R_target, V' = V_target,
+    and R~ = R, V~ = V (Eq. 3) without. Returns (v, {"iterations", "converged", "change"}).
+    `solve` checks the inputs and runs this for the paper's planner."""
+    R_e, V_e = (R, V) if R_target is None else (np.minimum(R, R_target), np.minimum(V, V_target))
+    rows, v = np.arange(len(R)), np.zeros(len(R))  # float64: float32 cannot resolve tol near 1/(1-gamma)
+    for it in range(1, max_iters + 1):
+        j = np.argmax(R + V * v, axis=1)
+        v_new = R_e[rows, j] + V_e[rows, j] * v[j]
+        change, v = float(np.max(np.abs(v_new - v))), v_new
+        if change <= tol:
+            return v, {"iterations": it, "converged": True, "change": change}
+    return v, {"iterations": max_iters, "converged": False, "change": change}
 
 
 def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pessimistic=False,
@@ -37,27 +43,29 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
     Without targets, the fixed point of Eq. 3, v[i] = max_j R[i, j] + V[i, j] v[j].
     With targets, Eq. 7: select j* = argmax_j R[i, j] + V[i, j] v[j] with the online
     values, evaluate v[i] = min(R, R')[i, j*] + min(V, V')[i, j*] v[j*] with the min.
-    With targets and `pessimistic` (beyond the paper): the online and target networks as
-    an ensemble of two, aggregated pessimistically for selection and evaluation alike,
-    v[i] = max_j min(R, R')[i, j] + min(V[i, j] v[j], V'[i, j] v[j]), the lowest backup
-    that R in [min(R, R'), max(R, R')] and V in [min(V, V'), max(V, V')] allow (for
-    v >= 0 this is Eq. 7's evaluation, for v < 0 the larger V is the pessimistic one);
-    a contraction like Eq. 3.
-    `edges` (boolean, optional) restricts the max to the trusted pairs; a row without
-    any trusted pair keeps all of its pairs (`usable_pairs`). Entries outside these pairs
-    are never read: they may be NaN (see `pair_values`).
+    Beyond the paper:
+    - `pessimistic` (with targets): the online and target networks as an ensemble of two,
+      aggregated pessimistically for selection and evaluation alike,
+      v[i] = max_j min(R, R')[i, j] + min(V[i, j] v[j], V'[i, j] v[j]), the lowest backup
+      that R in [min(R, R'), max(R, R')] and V in [min(V, V'), max(V, V')] allow (for
+      v >= 0 this is Eq. 7's evaluation, for v < 0 the larger V is the pessimistic one);
+      a contraction like Eq. 3.
+    - `edges` (boolean) restricts the max to the trusted pairs; a row without any trusted
+      pair keeps all of its pairs (`usable_pairs`). Entries outside these pairs are never
+      read: they may be NaN (see `pair_values`).
 
     solver="iterate": the paper's iteration of the update rule from v = 0 until no entry
-      changes by more than `tol`, at most `max_iters` times. Eq. 3 is a contraction
-      (factor max V < 1) and converges; Eq. 7 need not, and may cycle.
-    solver="policy": exact policy iteration of Eq. 3 with the online values (evaluate a
-      selection j* by a linear solve, re-select, until the selection repeats); with
-      targets its final selection is then evaluated exactly with the min, as in Eq. 7.
-      Always converges, and the values are those of one concrete waypoint plan.
-      (Not with `pessimistic`, whose backup is not linear in v for a fixed selection.)
+      changes by more than `tol`, at most `max_iters` times (`paper_iteration`). Eq. 3 is
+      a contraction (factor max V < 1) and converges; Eq. 7 need not, and may cycle.
+    solver="policy": exact policy iteration: evaluate a selection j* by a linear solve,
+      re-select, until the selection repeats (a few dozen solves where the iteration
+      takes thousands of sweeps). Eq. 3 and the pessimistic backup: their fixed point,
+      within `tol` of the iteration's (a last sweep checks it). With Eq. 7's targets, the
+      selection that solves Eq. 3 on the online values, evaluated exactly with the min:
+      always converges, to the value of one concrete waypoint plan.
 
-    Non-convergence is reported with a RuntimeWarning. With `return_info` also returns
-    {"iterations", "converged", "change"}.
+    Non-convergence is reported with a RuntimeWarning, values that overflow with a
+    ValueError. With `return_info` also returns {"iterations", "converged", "change"}.
     """
     R = np.asarray(R)
     if edges is not None:
@@ -79,17 +87,193 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
                              f"got range [{np.min(M):.4g}, {np.max(M):.4g}]")
     if solver not in ("iterate", "policy"):
         raise ValueError(f"solver must be 'iterate' or 'policy', got {solver!r}")
-    if pessimistic and (R_target is None or solver == "policy"):
-        raise ValueError("pessimistic needs R_target and V_target, and solver='iterate'")
+    if pessimistic and R_target is None:
+        raise ValueError("pessimistic needs R_target and V_target")
     if max_iters < 1:
         raise ValueError(f"max_iters must be positive, got {max_iters}")
-    select, evaluate = backups(R, V, R_target, V_target, pessimistic, edges)
-    step = _policy_iteration if solver == "policy" else _value_iteration
-    v, info = step(select, evaluate, tol, max_iters)
+    if solver == "iterate" and edges is None and not pessimistic:
+        v, info = paper_iteration(R, V, R_target, V_target, tol, max_iters)
+    else:
+        select, evaluate = backups(R, V, R_target, V_target, pessimistic, edges)
+        step = _policy_iteration if solver == "policy" else _value_iteration
+        v, info = step(select, evaluate, tol, max_iters)
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"waypoint DP ({solver}) overflowed to non-finite values "
+                         f"(max |R| = {np.max(np.abs(R if usable is None else R[usable])):.3g})")
     if not info["converged"]:
         warnings.warn(f"waypoint DP ({solver}) did not converge in {info['iterations']} "
                       f"iterations (last change {info['change']:.3g})", RuntimeWarning, stacklevel=2)
     return (v, info) if return_info else v
+
+
+def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_budget=4 * 2**30):
+    """Pre-plan of Algorithm 2 for all pairs (s_i, g_j), as (len(S), len(G)) float32 arrays:
+
+    a[i, j] = argmax_a Q(s_i, a, g_j),  V = Q(s_i, a, g_j),  R = R(s_i, a, g_j),
+    and with `targets` the target networks' V' = Q'(s_i, a, g_j), R' = R'(s_i, a, g_j).
+    V and V' are clipped to [0, gamma]: the true V_g(s) = E[gamma^T] with T >= 1 lies
+    there, and it keeps Eq. 3 a contraction. Pairs go through the networks in chunks of
+    about `chunk_pairs`, so memory stays bounded whatever N is; the results, about
+    24 len(S) len(G) bytes, are refused above `memory_budget` bytes (a ValueError).
+
+    With `trust` (a threshold on V, gamma^k_max), only the pairs that can be selected are
+    worth R, V' and R': Q runs on every pair, the other networks only on
+    usable = `usable_pairs`(V >= trust), returned as "usable"; elsewhere R, V' and R' are
+    NaN, so that nothing can read them unnoticed. On the usable pairs every value is bit
+    for bit the one without `trust`.
+    """
+    S, G = np.asarray(S, np.float32), np.asarray(G, np.float32)
+    n, m = len(S), len(G)
+    need = n * m * (4 * (4 if targets else 2) + 8 + (trust is not None))
+    if need > memory_budget:
+        raise ValueError(f"the pair values of {n} x {m} pairs need about {need / 2**30:.1f} GiB, "
+                         f"above the memory budget of {memory_budget / 2**30:.1f} GiB: use fewer "
+                         "waypoints, or raise memory_budget")
+    gamma = agent.cfg.gamma
+    others = {"R": agent.R.online}
+    if targets:
+        others.update(V_target=agent.Q.target, R_target=agent.R.target)
+    out = {name: np.empty((n, m), np.float32) for name in ("V", *others)}
+    out["a"] = np.empty((n, m), np.int64)
+    if trust is not None:
+        out["usable"] = np.empty((n, m), bool)
+    rows_per_chunk = max(1, chunk_pairs // m)
+    for lo in range(0, n, rows_per_chunk):
+        hi = min(n, lo + rows_per_chunk)
+        x = np.concatenate([np.repeat(S[lo:hi], m, axis=0), np.tile(G, (hi - lo, 1))], axis=1)
+        q = agent.Q.online(x)
+        a = np.argmax(q, axis=1)
+        pick = np.arange(len(a))
+        out["a"][lo:hi] = a.reshape(hi - lo, m)
+        out["V"][lo:hi] = np.clip(q[pick, a], 0.0, gamma).reshape(hi - lo, m)
+        usable = None
+        if trust is not None:
+            out["usable"][lo:hi] = usable_pairs(out["V"][lo:hi] >= trust)
+            usable = out["usable"][lo:hi].ravel()
+        for name, net in others.items():
+            out[name][lo:hi] = _forward_rows(net, x, usable)[pick, a].reshape(hi - lo, m)
+    if targets:
+        np.clip(out["V_target"], 0.0, gamma, out=out["V_target"])
+    return out
+
+
+class Planner:
+    """Algorithm 2: pre-plan over the waypoints W, then act by re-planning at every step.
+
+    The Config (`cfg`, default the agent's) chooses the variant: `clipped` (Eq. 7, else
+    Eq. 3), `plan_solver` ("iterate" as in the paper, or "policy"), `plan_bounds`
+    (project R onto the bounds that V and the reward range `reward_range = (r_lo, r_hi)`
+    imply, `reward_bounds`), `plan_max_segment` k_max (trust only pairs with
+    V >= gamma^k_max) and `plan_pessimistic` (the online and target networks as an
+    ensemble of two, aggregated by the min, in pre-planning and acting; see `solve`).
+    `preplanned` may give `pair_values(agent, W, W)` already computed (with targets), so
+    that several variants share one pre-plan. With a cut-off, R, R' and Q' run only on the
+    pairs that can be selected (`pair_values`' `trust`), in the pre-plan and in acting.
+    """
+
+    def __init__(self, agent, waypoints, reward_range=None, cfg=None, preplanned=None,
+                 chunk_pairs=4096, all_pairs=False):
+        self.agent, self.chunk_pairs = agent, chunk_pairs
+        self.cfg = cfg = agent.cfg if cfg is None else cfg
+        if cfg.plan_bounds and reward_range is None:
+            raise ValueError("plan_bounds needs the reward range (r_lo, r_hi)")
+        if cfg.plan_pessimistic and not cfg.clipped:
+            raise ValueError("plan_pessimistic needs the target networks (clipped=True)")
+        if getattr(agent, "R", None) is None:
+            raise ValueError("the planner needs a goal-conditioned agent with an R-network, "
+                             "not the standard-RL baseline")
+        self.reward_range = reward_range if cfg.plan_bounds else None
+        self.W = self._states("waypoints", waypoints)
+        self.targets = cfg.clipped
+        k_max = cfg.plan_max_segment
+        self.trust = None if k_max is None else cfg.gamma ** k_max
+        self.all_pairs = all_pairs
+        if preplanned is None:
+            pv = self.pairs(self.W, self.targets)
+        else:
+            pv = self._project({k: np.array(x) for k, x in preplanned.items()})
+        targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
+        self.v, self.info = solve(pv["R"], pv["V"], *targets, edges=self.trusted(pv),
+                                  solver=cfg.plan_solver, pessimistic=cfg.plan_pessimistic,
+                                  return_info=True)
+
+    def _states(self, name, S):
+        """S as a non-empty (n, state_dim) float32 array of finite states, else a ValueError."""
+        S = np.asarray(S, np.float32)
+        dim = self.agent.state_dim
+        if S.ndim != 2 or len(S) == 0 or S.shape[1] != dim:
+            raise ValueError(f"{name} must be a non-empty (n, {dim}) array, got shape {S.shape}")
+        if not np.all(np.isfinite(S)):
+            raise ValueError(f"{name} must be finite, got non-finite entries")
+        return S
+
+    def pairs(self, S, targets):
+        """pair_values of the states S against the waypoints, R projected onto its bounds;
+        with a cut-off k_max, R, V' and R' only on the pairs that can be selected (unless
+        `all_pairs`, which runs every network on every pair, as a reference)."""
+        trust = None if self.all_pairs else self.trust
+        return self._project(pair_values(self.agent, S, self.W, targets, self.chunk_pairs, trust))
+
+    def _project(self, pv):
+        """With plan_bounds, R (and R') clipped in place to the bounds that V (V') implies."""
+        if self.reward_range is not None:
+            for r, v in (("R", "V"), ("R_target", "V_target")):
+                if r in pv:
+                    lower, upper = reward_bounds(pv[v], *self.reward_range, self.cfg.gamma)
+                    np.clip(pv[r], lower, upper, out=pv[r])
+        return pv
+
+    def trusted(self, pv):
+        """The pairs short enough to trust, V >= gamma^k_max (None: all of them)."""
+        if self.trust is None:
+            return None
+        return pv["usable"] if "usable" in pv else pv["V"] >= self.trust
+
+    def _next_waypoint(self, s, evaluate=False):
+        """Algorithm 2's s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the trusted
+        waypoints (the selecting backups of `backups`); returns its index, its value (the
+        evaluating backup at it) and the pair values of s. The target networks run only
+        where they are needed."""
+        targets = self.targets and (evaluate or self.cfg.plan_pessimistic)
+        pv = self.pairs(self._states("the state", np.reshape(s, (1, -1))), targets)
+        select, evaluation = backups(pv["R"], pv["V"], pv.get("R_target"), pv.get("V_target"),
+                                     self.cfg.plan_pessimistic, self.trusted(pv))
+        j, value = plan_step(select, evaluation, self.v)
+        return int(j[0]), float(value[0]), pv
+
+    def act(self, s):
+        """s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s'); return pi_{s_next}(s)."""
+        j, _, pv = self._next_waypoint(s)
+        return int(pv["a"][0, j])
+
+    def value(self, s):
+        """The planner's estimate V(s) of the external discounted return from s: one
+        backup of the pre-planned values, evaluated as in pre-planning (Eq. 3, Eq. 7 or
+        the pessimistic backup)."""
+        return self._next_waypoint(s, evaluate=True)[1]
+
+
+def plan_episode(env, planner, seed):
+    """One episode acting with the planner, re-planning at every step (Sec. 4.2).
+
+    Returns (undiscounted external return, discounted return sum_t gamma^t r_t, and the
+    planner's estimate V(s_0) of the latter, Sec. 4.3)."""
+    s, _ = env.reset(seed=seed)
+    estimate, gamma = planner.value(s), planner.cfg.gamma
+    total, discounted, discount, done = 0.0, 0.0, 1.0, False
+    while not done:
+        s, r, terminated, truncated, _ = env.step(planner.act(s))
+        total, discounted, discount = total + r, discounted + discount * r, discount * gamma
+        done = terminated or truncated
+    return total, discounted, estimate
+
+
+# ---- beyond the paper: the generalised backup, and the speed tricks ---------------------
+
+def usable_pairs(edges):
+    """The trusted pairs `edges`, except that a row with no trusted pair keeps all of its
+    pairs (a waypoint must always have a next one)."""
+    return edges | ~edges.any(axis=-1, keepdims=True)
 
 
 def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
@@ -112,9 +296,16 @@ def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
         usable = usable_pairs(edges)
         select = (np.where(usable, select[0], -np.inf),
                   *(V_b if V_b is V else np.where(usable, V_b, 0.0) for V_b in select[1:]))
-    if R_target is None:
-        evaluate = select  # Eq. 3: the selecting values evaluate, too
+    if R_target is None or pessimistic:
+        evaluate = select  # the selecting values evaluate, too
     return select, evaluate
+
+
+def plan_step(select, evaluate, v):
+    """One backup of `backups` at the values v: (j*, value), j* = argmax_j of `select` (for
+    each row, Algorithm 2's s_next) and `evaluate` at j*, R_b[i, j*] + V_b[i, j*] v[j*]."""
+    best = _select(select, v)
+    return best, _backup(evaluate, v, best)
 
 
 def _discounts(backup, v):
@@ -151,12 +342,13 @@ def _backup(backup, v, best):
     return R + np.where(v[best] >= 0, lo, hi) * v[best]
 
 
-def _value_iteration(select, evaluate, tol, max_iters):
-    """v <- backup of `evaluate` at j* = the argmax of `select`'s (Eq. 3 / Eq. 7)."""
-    v = np.zeros(len(select[0][0]))  # float64: float32 cannot resolve tol on values near 1/(1-gamma)
+def _value_iteration(select, evaluate, tol, max_iters, v=None):
+    """v <- backup of `evaluate` at j* = the argmax of `select`'s (Eq. 3 / Eq. 7), from v
+    (default 0)."""
+    v = np.zeros(len(select[0])) if v is None else v  # float64: float32 cannot resolve tol
     change = np.inf
     for it in range(1, max_iters + 1):
-        v_new = _backup(evaluate, v, _select(select, v))
+        v_new = plan_step(select, evaluate, v)[1]
         change = float(np.max(np.abs(v_new - v)))
         v = v_new
         if change <= tol:
@@ -164,32 +356,40 @@ def _value_iteration(select, evaluate, tol, max_iters):
     return v, {"iterations": max_iters, "converged": False, "change": change}
 
 
-def _evaluate(R, V, best):
-    """The exact value of a fixed selection: solve v = R[i, j*] + V[i, j*] v[j*]."""
-    rows = np.arange(len(R))
-    A = np.eye(len(R))
-    A[rows, best] -= V[rows, best]
-    return np.linalg.solve(A, R[rows, best].astype(np.float64))
+def _evaluate(backup, v, best):
+    """The exact value u of a fixed selection j* = best, with the discounts V_b that the
+    signs of v pick: solve u = R_b[i, j*] + V_b[i, j*] u[j*]."""
+    rows = np.arange(len(best))
+    R, lo, hi = (M[rows, best] for M in backup)
+    A = np.eye(len(best))
+    A[rows, best] -= np.where(v[best] >= 0, lo, hi)
+    return np.linalg.solve(A, R.astype(np.float64))
 
 
 def _policy_iteration(select, evaluate, tol, max_iters):
-    """Exact policy iteration of Eq. 3 on the online (R, V): evaluate the selection j*
-    exactly, re-select j* = argmax_j R + V v, stop when the selection repeats. With
-    targets, the selection so found is then evaluated once, exactly, with the min:
-    selection and evaluation stay decoupled as in Eq. 7, and there is no loop between
-    them that could cycle."""
-    R, V, _ = select
-    v, seen, converged = np.zeros(len(R)), set(), False
-    for _ in range(max_iters):
+    """Exact policy iteration of the selecting backup: evaluate the selection j* (with the
+    discounts the signs of v pick at j*, for the pessimistic backup) by one linear solve,
+    re-select, stop when selection and signs repeat those of the previous round: then
+    v is the exact fixed point. A longer cycle (a tie, or signs that flip) is settled by
+    sweeps of the iteration, which converges from there. With Eq. 7's targets the
+    selection so found on the online values is then evaluated once, exactly, with the
+    min: selection and evaluation stay decoupled, and no loop between them can cycle."""
+    v, seen, previous = np.zeros(len(select[0])), set(), None
+    for rounds in range(1, max_iters + 1):
         best = _select(select, v)
-        if best.tobytes() in seen:
-            converged = True
+        key = best.tobytes() + (b"" if select[1] is select[2] else (v[best] >= 0).tobytes())
+        if key == previous or key in seen:
             break
-        seen.add(best.tobytes())
-        v = _evaluate(R, V, best)
+        seen.add(key)
+        previous = key
+        v = _evaluate(select, v, best)
+    info = {"iterations": len(seen), "converged": key == previous, "change": 0.0}
     if evaluate is not select:
-        v = _evaluate(*evaluate[:2], best)
-    return v, {"iterations": len(seen), "converged": converged, "change": 0.0 if converged else np.inf}
+        return _evaluate(evaluate, v, best), {**info, "converged": key in seen}
+    if not info["converged"]:
+        v, sweeps = _value_iteration(select, evaluate, tol, max(1, max_iters - rounds), v)
+        info = {**sweeps, "iterations": len(seen) + sweeps["iterations"]}
+    return v, info
 
 
 def reward_bounds(V, r_lo, r_hi, gamma):
@@ -211,51 +411,6 @@ def reward_bounds(V, r_lo, r_hi, gamma):
     return lower, upper
 
 
-def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None):
-    """Pre-plan of Algorithm 2 for all pairs (s_i, g_j), as (len(S), len(G)) float32 arrays:
-
-    a[i, j] = argmax_a Q(s_i, a, g_j),  V = Q(s_i, a, g_j),  R = R(s_i, a, g_j),
-    and with `targets` the target networks' V' = Q'(s_i, a, g_j), R' = R'(s_i, a, g_j).
-    V and V' are clipped to [0, gamma]: the true V_g(s) = E[gamma^T] with T >= 1 lies
-    there, and it keeps Eq. 3 a contraction. Pairs go through the networks in chunks of
-    about `chunk_pairs`, so memory stays bounded whatever N is.
-
-    With `trust` (a threshold on V, gamma^k_max), only the pairs that can be selected are
-    worth R, V' and R': Q runs on every pair, the other networks only on
-    usable = `usable_pairs`(V >= trust), returned as "usable"; elsewhere R, V' and R' are
-    NaN, so that nothing can read them unnoticed. On the usable pairs every value is bit
-    for bit the one without `trust`.
-    """
-    S, G = np.asarray(S, np.float32), np.asarray(G, np.float32)
-    n, m = len(S), len(G)
-    gamma = agent.cfg.gamma
-    others = {"R": agent.R.online}
-    if targets:
-        others.update(V_target=agent.Q.target, R_target=agent.R.target)
-    out = {name: np.empty((n, m), np.float32) for name in ("V", *others)}
-    out["a"] = np.empty((n, m), np.int64)
-    if trust is not None:
-        out["usable"] = np.empty((n, m), bool)
-    rows_per_chunk = max(1, chunk_pairs // m)
-    for lo in range(0, n, rows_per_chunk):
-        hi = min(n, lo + rows_per_chunk)
-        x = np.concatenate([np.repeat(S[lo:hi], m, axis=0), np.tile(G, (hi - lo, 1))], axis=1)
-        q = agent.Q.online(x)
-        a = np.argmax(q, axis=1)
-        pick = np.arange(len(a))
-        out["a"][lo:hi] = a.reshape(hi - lo, m)
-        out["V"][lo:hi] = np.clip(q[pick, a], 0.0, gamma).reshape(hi - lo, m)
-        usable = None
-        if trust is not None:
-            out["usable"][lo:hi] = usable_pairs(out["V"][lo:hi] >= trust)
-            usable = out["usable"][lo:hi].ravel()
-        for name, net in others.items():
-            out[name][lo:hi] = _forward_rows(net, x, usable)[pick, a].reshape(hi - lo, m)
-    if targets:
-        np.clip(out["V_target"], 0.0, gamma, out=out["V_target"])
-    return out
-
-
 def _forward_rows(net, x, rows=None):
     """net(x) on the rows where `rows` (boolean) holds, NaN elsewhere, bit for bit as net(x).
     The hidden layers run on those rows alone; the last, narrow and cheap, on a batch of
@@ -273,99 +428,12 @@ def _forward_rows(net, x, rows=None):
     return y
 
 
-class Planner:
-    """Algorithm 2: pre-plan over the waypoints W, then act by re-planning at every step.
-
-    The Config (`cfg`, default the agent's) chooses the variant: `clipped` (Eq. 7, else
-    Eq. 3), `plan_solver` ("iterate" as in the paper, or "policy"), `plan_bounds`
-    (project R onto the bounds that V and the reward range `reward_range = (r_lo, r_hi)`
-    imply, `reward_bounds`), `plan_max_segment` k_max (trust only pairs with
-    V >= gamma^k_max) and `plan_pessimistic` (the online and target networks as an
-    ensemble of two, aggregated by the min, in pre-planning and acting; see `solve`).
-    `preplanned` may give `pair_values(agent, W, W)` already computed (with targets), so
-    that several variants share one pre-plan. With a cut-off, R, R' and Q' run only on the
-    pairs that can be selected (`pair_values`' `trust`), in the pre-plan and in acting.
-    """
-
-    def __init__(self, agent, waypoints, reward_range=None, cfg=None, preplanned=None,
-                 chunk_pairs=4096, all_pairs=False):
-        self.agent, self.chunk_pairs = agent, chunk_pairs
-        self.cfg = cfg = agent.cfg if cfg is None else cfg
-        if cfg.plan_bounds and reward_range is None:
-            raise ValueError("plan_bounds needs the reward range (r_lo, r_hi)")
-        if cfg.plan_pessimistic and not cfg.clipped:
-            raise ValueError("plan_pessimistic needs the target networks (clipped=True)")
-        self.reward_range = reward_range if cfg.plan_bounds else None
-        self.W = np.asarray(waypoints, np.float32)
-        self.targets = cfg.clipped
-        k_max = cfg.plan_max_segment
-        self.trust = None if k_max is None else cfg.gamma ** k_max
-        self.all_pairs = all_pairs
-        if preplanned is None:
-            pv = self.pairs(self.W, self.targets)
-        else:
-            pv = self._project({k: np.array(x) for k, x in preplanned.items()})
-        targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
-        self.v, self.info = solve(pv["R"], pv["V"], *targets, edges=self.trusted(pv),
-                                  solver=cfg.plan_solver, pessimistic=cfg.plan_pessimistic,
-                                  return_info=True)
-
-    def pairs(self, S, targets):
-        """pair_values of the states S against the waypoints, R projected onto its bounds;
-        with a cut-off k_max, R, V' and R' only on the pairs that can be selected (unless
-        `all_pairs`, which runs every network on every pair, as a reference)."""
-        trust = None if self.all_pairs else self.trust
-        return self._project(pair_values(self.agent, S, self.W, targets, self.chunk_pairs, trust))
-
-    def _project(self, pv):
-        """With plan_bounds, R (and R') clipped in place to the bounds that V (V') implies."""
-        if self.reward_range is not None:
-            for r, v in (("R", "V"), ("R_target", "V_target")):
-                if r in pv:
-                    lower, upper = reward_bounds(pv[v], *self.reward_range, self.cfg.gamma)
-                    np.clip(pv[r], lower, upper, out=pv[r])
-        return pv
-
-    def trusted(self, pv):
-        """The pairs short enough to trust, V >= gamma^k_max (None: all of them)."""
-        if self.trust is None:
-            return None
-        return pv["usable"] if "usable" in pv else pv["V"] >= self.trust
-
-    def _next_waypoint(self, s, evaluate=False):
-        """Algorithm 2's s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the trusted
-        waypoints (the selecting backups of `backups`); returns its index, its value (the
-        evaluating backup at it) and the pair values of s. The target networks run only
-        where they are needed."""
-        targets = self.targets and (evaluate or self.cfg.plan_pessimistic)
-        pv = self.pairs(np.atleast_2d(s), targets)
-        select, evaluation = backups(pv["R"], pv["V"], pv.get("R_target"), pv.get("V_target"),
-                                     self.cfg.plan_pessimistic, self.trusted(pv))
-        j = _select(select, self.v)
-        return int(j[0]), float(_backup(evaluation, self.v, j)[0]), pv
-
-    def act(self, s):
-        """s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s'); return pi_{s_next}(s)."""
-        j, _, pv = self._next_waypoint(s)
-        return int(pv["a"][0, j])
-
-    def value(self, s):
-        """The planner's estimate V(s) of the external discounted return from s: one
-        backup of the pre-planned values, evaluated as in pre-planning (Eq. 3, Eq. 7 or
-        the pessimistic backup)."""
-        return self._next_waypoint(s, evaluate=True)[1]
-
-
-def plan_episode(env, planner, seed):
-    """One episode acting with the planner, re-planning at every step (Sec. 4.2).
-
-    Returns (undiscounted external return, discounted return sum_t gamma^t r_t, and the
-    planner's estimate V(s_0) of the latter, Sec. 4.3)."""
-    s, _ = env.reset(seed=seed)
-    estimate, gamma = planner.value(s), planner.cfg.gamma
-    total, discounted, discount, done = 0.0, 0.0, 1.0, False
-    while not done:
-        s, r, terminated, truncated, _ = env.step(planner.act(s))
-        total, discounted, discount = total + r, discounted + discount * r, discount * gamma
-        done = terminated or truncated
-    return total, discounted, estimate
+def _check_matrix(name, M, shape=None, usable=None):
+    """M as an array, if square (of `shape`) and finite on the `usable` pairs (default all)."""
+    M = np.asarray(M)
+    if M.ndim != 2 or M.shape[0] != M.shape[1] or M.size == 0 or (shape is not None and M.shape != shape):
+        want = f"{shape}" if shape is not None else "square (N, N) with N >= 1"
+        raise ValueError(f"{name} must be {want}, got shape {M.shape}")
+    if not np.all(np.isfinite(M if usable is None else M[usable])):
+        raise ValueError(f"{name} has non-finite entries")
+    return M

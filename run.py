@@ -665,7 +665,11 @@ def bench_parallel(quick):
 
 def bench_planning(quick, agent_path):
     """Pre-plan (pairwise evaluation of the four networks), the DP and acting, against the
-    sgemm rate of the network's widest layer measured here, in this process's threads."""
+    sgemm rate of the network's widest layer measured here, in this process's threads.
+    The default planner also by policy iteration (`dp_policy_*`, and how many of its actions
+    on the last 200 states differ from the iteration's), its own pre-plan on the pairs that
+    can be selected (`preplan_default_*`) and its acting with every network on every pair
+    (`act_ms_default_all_pairs_*`, the reference)."""
     import tracemalloc
     from gcplan import Agent
     from planner import Planner, pair_values
@@ -692,20 +696,35 @@ def bench_planning(quick, agent_path):
                     f"preplan_gflops_N{n}": n * n * flop_per_pair / med / 1e9,
                     f"preplan_peak_mb_N{n}": peak / 2**20 - result_mb})
     n = sizes_n[-2] if not quick else sizes_n[-1]  # N = 1000 (500 with --quick)
-    pv = pair_values(agent, states[:n], states[:n])
-    for dp_key, act_key, name in (("dp", "act_ms_default", Settings.planner),
-                                  ("dp_paper", "act_ms", "paper")):
+    W = states[:n]
+    default = planner_config(agent.cfg, Settings.planner)
+    trust = default.gamma ** default.plan_max_segment
+    own = _timed(lambda: pair_values(agent, W, W, trust=trust), 1 if quick else 3)
+    usable = pair_values(agent, W, W, trust=trust)["usable"]
+    out.update({f"preplan_default_s_N{n}": own[0], f"preplan_default_usable_N{n}": float(usable.mean())})
+    pv = pair_values(agent, W, W)
+    planners = {}
+    for dp_key, act_key, cfg in (("dp", "act_ms_default", default),
+                                 ("dp_policy", "act_ms_default_policy", replace(default, plan_solver="policy")),
+                                 ("dp_paper", "act_ms", planner_config(agent.cfg, "paper"))):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # reported as dp_converged
             t = time.perf_counter()  # the DP, and R's projection onto its bounds if any
-            planner = Planner(agent, states[:n], (1.0, 1.0), cfg=planner_config(agent.cfg, name),
-                              preplanned=pv)
+            planner = planners[dp_key] = Planner(agent, W, (1.0, 1.0), cfg=cfg, preplanned=pv)
             dp = time.perf_counter() - t
         info = planner.info
         act = _timed(lambda: planner.act(states[-1]), 5 if quick else 50)
-        out.update({f"{dp_key}_ms_per_iter_N{n}": 1e3 * dp / info["iterations"],
+        out.update({f"{dp_key}_ms_per_iter_N{n}": 1e3 * dp / info["iterations"], f"{dp_key}_s_N{n}": dp,
                     f"{dp_key}_iters_N{n}": info["iterations"],
                     f"{dp_key}_converged_N{n}": info["converged"], f"{act_key}_N{n}": 1e3 * act[0]})
+    reference = Planner(agent, W, (1.0, 1.0), cfg=replace(default, plan_solver="policy"),
+                        preplanned=pv, all_pairs=True)
+    out[f"act_ms_default_all_pairs_N{n}"] = 1e3 * _timed(lambda: reference.act(states[-1]),
+                                                         5 if quick else 50)[0]
+    probe = states[-200:]
+    out[f"dp_policy_actions_differ_N{n}"] = sum(planners["dp"].act(s) != planners["dp_policy"].act(s)
+                                                for s in probe)
+    out[f"dp_policy_max_value_change_N{n}"] = float(np.max(np.abs(planners["dp"].v - planners["dp_policy"].v)))
     return out
 
 

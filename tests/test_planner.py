@@ -33,7 +33,7 @@ def solve(R, V, R_target=None, V_target=None, solver="iterate", **kw):
 
 
 @contextlib.contextmanager
-def strict(solver):
+def strict():
     """A context in which a non-convergence RuntimeWarning is an error: Eq. 3 is a
     max(V)-contraction, so the paper's iteration must converge, and so must exact policy
     iteration (solver="policy"), ties included."""
@@ -119,7 +119,7 @@ def test_deterministic_all_waypoints_gives_optimal_value(solver, seed, S, A, gam
     mdp = T.random_deterministic_mdp(seed, S, min(A, S), n_terminal)
     v_star = T.optimal_value(mdp, gamma)
     wp = T.waypoint_matrices(mdp, gamma)
-    with strict(solver):  # Eq. 3 must converge
+    with strict():  # Eq. 3 must converge
         v = solve(wp.R, wp.V, solver=solver, tol=TOL)
         v_default = solve(wp.R, wp.V, solver=solver)  # default tol = 1e-6
     np.testing.assert_allclose(v, v_star, rtol=1e-6, atol=1e-8)
@@ -144,7 +144,7 @@ def test_deterministic_optimal_trajectory_waypoints_suffice(
         s = int(nxt[s])
     W = np.array(sorted(orbit))
     wp = T.waypoint_matrices(mdp, gamma, W)
-    with strict(solver):
+    with strict():
         v = solve(wp.R, wp.V, solver=solver, tol=TOL)
     np.testing.assert_allclose(v, T.optimal_value(mdp, gamma)[W], rtol=1e-6, atol=1e-8)
 
@@ -206,7 +206,7 @@ def test_stochastic_value_is_achieved_by_own_plan(solver, seed, S, A, gamma, n_t
     mdp = T.random_stochastic_mdp(rng, S, A, n_terminal)
     W = np.arange(S) if all_waypoints else sub_waypoints(rng, S)
     wp = T.waypoint_matrices(mdp, gamma, W)
-    with strict(solver):
+    with strict():
         v = solve(wp.R, wp.V, solver=solver, tol=TOL)
     atol = 1e-7 * (1 + np.max(np.abs(v)))
     choice = np.argmax(wp.R + wp.V * v[None, :], axis=1)
@@ -223,11 +223,11 @@ def test_stochastic_value_is_achieved_by_own_plan(solver, seed, S, A, gamma, n_t
 
 def _check_eq7_against_eq3(solver, R, V, u_R, u_V, rho, up_R, up_V, tol=TOL):
     """Shared assertions for non-negative R (Eq. 7 vs Eq. 3, see the callers)."""
-    with strict(solver):
+    with strict():
         v3 = solve(R, V, solver=solver, tol=tol)
     gmax = float(np.max(V))
     slack = gmax / (1 - gmax) * tol + 1e-9 * (1 + np.max(np.abs(v3)))
-    with strict(solver):
+    with strict():
         # targets equal to the online values: Eq. 7 is Eq. 3
         v_eq = solve(R, V, R, V, solver=solver, tol=tol)
         # targets above the online values: the min picks the online ones, Eq. 7 is Eq. 3
@@ -308,8 +308,7 @@ def test_eq7_iterates_follow_algorithm2(RV, data, n_iters):
     R, V = RV
     Rt = data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-10.0, 10.0)))
     Vt = data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(0.0, 0.95)))
-    solver = None if SOLVERS == [None] else "iterate"
-    v = solve_quiet(R, V, Rt, Vt, solver=solver, tol=0.0, max_iters=n_iters)
+    v = solve_quiet(R, V, Rt, Vt, solver="iterate", tol=0.0, max_iters=n_iters)
     # tol = 0 may stop early only at an exact fixed point, where further sweeps change nothing
     np.testing.assert_allclose(v, eq7_reference(R, V, Rt, Vt, n_iters), rtol=1e-12, atol=1e-12)
 
@@ -379,7 +378,7 @@ def test_random_matrix_fixed_point(solver, RV, tol):
     the last sweep changed nothing by more than tol), and it is within
     max(V) / (1 - max(V)) tol of the exact solution of Eq. 2 (policy iteration)."""
     R, V = RV
-    with strict(solver):
+    with strict():
         v = solve(R, V, solver=solver, tol=tol)
     g = float(np.max(V))
     eps = 1e-12 * (1 + np.max(np.abs(R)) / (1 - g))
@@ -395,7 +394,7 @@ def test_random_matrix_fixed_point(solver, RV, tol):
 def test_default_tolerance_fixed_point(solver, RV):
     """The default tol = 1e-6 is honoured: |v - T v| <= 1e-6."""
     R, V = RV
-    with strict(solver):
+    with strict():
         v = solve(R, V, solver=solver)
     assert np.max(np.abs(v - bellman(R, V, v))) <= 1e-6 + 1e-10
 
@@ -408,12 +407,12 @@ def test_large_matrices(solver, n):
     rng = np.random.default_rng(n)
     R = rng.normal(size=(n, n))
     V = rng.uniform(0.0, 0.9, size=(n, n)) * (rng.random((n, n)) < 0.3)
-    with strict(solver):
+    with strict():
         v = solve(R, V, solver=solver, tol=1e-10)
     v_exact, _ = T.exact_waypoint_value(R, V)
     np.testing.assert_allclose(v, v_exact, rtol=0, atol=1e-8)
     assert np.max(np.abs(v - bellman(R, V, v))) <= 1e-9
-    if solver in (None, "iterate"):
+    if solver == "iterate":
         Rt, Vt = R - rng.uniform(0, 0.5, (n, n)), V * rng.uniform(0.5, 1.0, (n, n))
         rows, u = np.arange(n), np.zeros(n)
         for _ in range(25):
@@ -423,7 +422,6 @@ def test_large_matrices(solver, n):
         np.testing.assert_allclose(v7, u, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.skipif("policy" not in SOLVERS, reason="no policy solver")
 def test_policy_solver_exact_tie_is_not_reported_as_nonconvergence():
     """Row 0 has two plans worth exactly 1: go to w_1 (R = 1, V = 0) or loop on w_0
     (R = 0.3, V = 0.7: 0.3 / (1 - 0.7) = 1). Policy iteration has converged as soon as the
@@ -509,7 +507,7 @@ def test_hand_example_eq3(solver):
 # A -> B, B -> C, see above), then evaluate that selection once with the min:
 # v(B) = 1/4 + 1/2 * 0 = 1/4, v(A) = 0 + 1/2 * 1/4 = 1/8. So v = (1/8, 1/4, 0): not the
 # fixed point of Eq. 7.
-HAND_EQ7 = {None: [1.0, 0.25, 0.0], "iterate": [1.0, 0.25, 0.0], "policy": [0.125, 0.25, 0.0]}
+HAND_EQ7 = {"iterate": [1.0, 0.25, 0.0], "policy": [0.125, 0.25, 0.0]}
 
 
 @solvers
@@ -527,7 +525,6 @@ def test_hand_example_eq7(solver):
                                expected, rtol=0, atol=1e-12)
 
 
-@pytest.mark.skipif("policy" not in SOLVERS, reason="no policy solver")
 @settings(max_examples=100, **SETTINGS)
 @given(seed=seeds, n=st.integers(1, 7))
 def test_policy_solver_targets_evaluate_the_eq3_selection(seed, n):
@@ -537,7 +534,7 @@ def test_policy_solver_targets_evaluate_the_eq3_selection(seed, n):
     rng = np.random.default_rng(seed)
     R, V = rng.normal(size=(n, n)), rng.uniform(0, 0.95, (n, n))
     Rt, Vt = R + rng.normal(0, 0.5, (n, n)), np.clip(V + rng.normal(0, 0.1, (n, n)), 0, 0.95)
-    with strict("policy"):
+    with strict():
         v = solve(R, V, Rt, Vt, solver="policy")
     _, c = T.exact_waypoint_value(R, V)
     rows = np.arange(n)
@@ -636,7 +633,7 @@ def test_pessimistic_ensemble_of_two(RV, data, edges):
                  0.0, 0.95)
     E = np.array(data.draw(hnp.arrays(bool, R.shape))) if edges else None
     kw = dict(edges=E, tol=1e-12, max_iters=100_000)
-    with strict("iterate"):
+    with strict():
         v = solve(R, V, Rt, Vt, pessimistic=True, **kw)
         online = solve(R, V, **kw)
     keep = np.ones(R.shape, bool) if E is None else planner.usable_pairs(E)
@@ -644,7 +641,7 @@ def test_pessimistic_ensemble_of_two(RV, data, edges):
     np.testing.assert_allclose(v, backup, rtol=0, atol=1e-9)
     assert np.all(v <= online + 1e-8)
     if R.min() >= 0 and Rt.min() >= 0:
-        with strict("policy"):
+        with strict():
             online_plan = solve(R, V, Rt, Vt, solver="policy", **kw)
         assert np.all(v >= online_plan - 1e-8)
 
@@ -655,7 +652,7 @@ def test_pessimistic_backup_is_the_lowest_member_bit_for_bit(data, n, m, edges):
     """The pessimistic backup as one backup, R_low + V_b v with V_b = min(V, V') where
     v[j] >= 0 and max(V, V') where v[j] < 0, selects and evaluates exactly (bit for bit)
     as the ensemble min(R_low + V v, R_low + V' v) written out, for float32 pair values
-    and float64 values of either sign (n > 64 rows crosses a block of `_select`)."""
+    and float64 values of either sign (n > 64 rows crosses a row block of the selection)."""
     rewards = st.floats(-50.0, 50.0, width=32)
     discounts = st.floats(0.0, float(np.float32(0.99)), width=32)
     R, Rt = (data.draw(hnp.arrays(np.float32, (n, m), elements=rewards)) for _ in range(2))
@@ -663,20 +660,19 @@ def test_pessimistic_backup_is_the_lowest_member_bit_for_bit(data, n, m, edges):
     v = data.draw(hnp.arrays(np.float64, m, elements=st.floats(-100.0, 100.0)))
     E = np.array(data.draw(hnp.arrays(bool, (n, m)))) if edges else None
     select, evaluate = planner.backups(R, V, Rt, Vt, pessimistic=True, edges=E)
-    best = planner._select(select, v)
+    best, value = planner.plan_step(select, evaluate, v)
     R_low = np.minimum(R, Rt)
     ensemble = np.minimum(V * v + R_low, Vt * v + R_low)
     usable = np.ones((n, m), bool) if E is None else planner.usable_pairs(E)
     np.testing.assert_array_equal(best, np.argmax(np.where(usable, ensemble, -np.inf), axis=1))
-    np.testing.assert_array_equal(planner._backup(evaluate, v, best), ensemble[np.arange(n), best])
+    np.testing.assert_array_equal(value, ensemble[np.arange(n), best])
 
 
-def test_pessimistic_needs_targets_and_iteration():
+def test_pessimistic_needs_targets():
     R, V = np.ones((2, 2)), np.full((2, 2), 0.5)
-    with pytest.raises(ValueError, match="pessimistic"):
-        planner.solve(R, V, pessimistic=True)
-    with pytest.raises(ValueError, match="pessimistic"):
-        planner.solve(R, V, R, V, solver="policy", pessimistic=True)
+    for solver in SOLVERS:
+        with pytest.raises(ValueError, match="pessimistic"):
+            planner.solve(R, V, pessimistic=True, solver=solver)
 
 
 # ---- the networks run only where the result can depend on them --------------------------
@@ -741,3 +737,95 @@ def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs():
             s, _, terminated, truncated, _ = env.step(a)
             done, steps = terminated or truncated, steps + 1
         assert steps >= 8
+
+
+# ---- policy iteration of the pessimistic backup ------------------------------------------
+
+@settings(max_examples=100, **SETTINGS)
+@given(RV=square_matrices(), data=st.data(), edges=st.booleans())
+def test_pessimistic_policy_iteration_reaches_the_iterations_fixed_point(RV, data, edges):
+    """solver="policy" with `pessimistic` (rewards of both signs, so v of both signs, and
+    trusted edges): the fixed point the iteration converges to, within the tolerance, with
+    no more backups than the iteration (and no warning)."""
+    R, V = RV
+    Rt = R - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-1.0, 3.0)))
+    Vt = np.clip(V - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-0.2, 0.5))),
+                 0.0, 0.95)
+    E = np.array(data.draw(hnp.arrays(bool, R.shape))) if edges else None
+    kw = dict(edges=E, pessimistic=True, tol=1e-12, max_iters=100_000, return_info=True)
+    with strict():
+        v_it, it = solve(R, V, Rt, Vt, solver="iterate", **kw)
+        v_pi, pi = solve(R, V, Rt, Vt, solver="policy", **kw)
+    gmax = max(float(np.max(V)), float(np.max(Vt)))
+    np.testing.assert_allclose(v_pi, v_it, rtol=0, atol=2 * gmax / (1 - gmax) * 1e-12 + 1e-9)
+    assert pi["iterations"] <= it["iterations"]
+
+
+@settings(max_examples=60, **SETTINGS)
+@given(seed=seeds, S=n_states, A=n_actions, gamma=gammas, n_terminal=n_terminals)
+def test_pessimistic_policy_iteration_is_exact_on_tabular_values(seed, S, A, gamma, n_terminal):
+    """With targets equal to the online values the pessimistic backup is Eq. 3, and policy
+    iteration gives V* on a deterministic MDP with W = S (see test 1)."""
+    mdp = T.random_deterministic_mdp(seed, S, min(A, S), n_terminal)
+    wp = T.waypoint_matrices(mdp, gamma)
+    with strict():
+        v = solve(wp.R, wp.V, wp.R, wp.V, solver="policy", pessimistic=True)
+    np.testing.assert_allclose(v, T.optimal_value(mdp, gamma), rtol=1e-9, atol=1e-9)
+
+
+def test_pessimistic_policy_iteration_needs_few_backups():
+    """N = 300 random pairs with a discount near 1: policy iteration takes a few dozen
+    solves where the iteration takes hundreds of sweeps, to the same values."""
+    rng = np.random.default_rng(1)
+    n = 300
+    R = rng.uniform(0.0, 1.0, (n, n))
+    V = rng.uniform(0.9, 0.99, (n, n))
+    Rt, Vt = R - rng.uniform(0, 0.5, (n, n)), np.clip(V - rng.uniform(0, 0.05, (n, n)), 0, 0.99)
+    kw = dict(pessimistic=True, tol=1e-9, return_info=True, max_iters=10_000)
+    with strict():
+        v_it, it = solve(R, V, Rt, Vt, **kw)
+        v_pi, pi = solve(R, V, Rt, Vt, solver="policy", **kw)
+    np.testing.assert_allclose(v_pi, v_it, rtol=0, atol=1e-6)
+    assert pi["iterations"] <= 30 < 300 <= it["iterations"]
+
+
+# ---- bad input: a clear error, not a traceback or a silent wrong answer ------------------
+
+def test_planner_refuses_bad_waypoints_states_and_agents():
+    from gcplan import Agent, Config
+
+    agent, W = spread_agent()
+    for bad in (W[:0], W[:, :3], W[0], np.where(np.eye(50, 4) > 0, np.nan, W)):
+        with pytest.raises(ValueError, match="waypoints"):
+            planner.Planner(agent, bad)
+    dqn = Agent(4, 2, Config(hidden=(8,)), np.random.default_rng(0), goal_conditioned=False)
+    with pytest.raises(ValueError, match="goal-conditioned"):
+        planner.Planner(dqn, W)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = planner.Planner(agent, W)
+    for bad in ([np.nan, 0, 0, 0], [0.0, 0.0, 0.0], np.zeros((2, 4))):
+        with pytest.raises(ValueError, match="state"):
+            p.act(np.array(bad, np.float32))
+
+
+@pytest.mark.parametrize("pessimistic", [False, True])
+@solvers
+def test_overflowing_values_raise(solver, pessimistic):
+    """R = 1e308 is finite, but v = R / (1 - V) is not: an error, not silent inf or NaN."""
+    R, V = np.full((2, 2), 1e308), np.full((2, 2), 0.5)
+    with pytest.raises(ValueError, match="overflow"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        solve(R, V, R, V, solver=solver, pessimistic=pessimistic)
+
+
+def test_pair_values_refuses_above_the_memory_budget():
+    """N = 20000 waypoints would need about 9 GiB of pair values: refused before any work,
+    with the estimate in the message; a smaller budget refuses a small N, too."""
+    agent, W = spread_agent()
+    many = np.zeros((20000, 4), np.float32)
+    with pytest.raises(ValueError, match=r"20000 x 20000 pairs need about 8.9 GiB"):
+        planner.pair_values(agent, many, many)
+    with pytest.raises(ValueError, match="memory budget"):
+        planner.pair_values(agent, W, W, memory_budget=50 * 50 * 20)
+    assert planner.pair_values(agent, W, W, memory_budget=50 * 50 * 24)["V"].shape == (50, 50)
