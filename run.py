@@ -724,7 +724,6 @@ def bench_planning(quick, agent_path):
     probe = states[-200:]
     out[f"dp_policy_actions_differ_N{n}"] = sum(planners["dp"].act(s) != planners["dp_policy"].act(s)
                                                 for s in probe)
-    out[f"dp_policy_max_value_change_N{n}"] = float(np.max(np.abs(planners["dp"].v - planners["dp_policy"].v)))
     return out
 
 
