@@ -901,12 +901,13 @@ def _run_jobs(tasks, out, pool, stopped):
             for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a second Ctrl-C
                 signal.signal(sig, signal.SIG_IGN)  # must not cut writing what was measured
             if pending:
-                for future in pending:
-                    future.cancel()
                 open(os.path.join(out, JOBS, "stop"), "w").close()  # seen at a job's next report
-                if local:  # local jobs end at once
-                    for p in multiprocessing.active_children():
+                if local:  # local jobs end at once; the pool then fails their futures itself
+                    for p in multiprocessing.active_children():  # (a cancelled one would race it)
                         p.terminate()
+                else:
+                    for future in pending:
+                        future.cancel()
         collect(show=False)
     if local or not pending:  # jobs still running on a cluster must see the stop file
         shutil.rmtree(os.path.join(out, JOBS))
