@@ -746,8 +746,9 @@ def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs():
 def test_pessimistic_policy_iteration_reaches_the_iterations_fixed_point(RV, data, edges):
     """solver="policy" with `pessimistic` (rewards of both signs, so v of both signs, and
     trusted edges): the fixed point the iteration converges to, within the tolerance, with
-    no more backups than the iteration, but for the one solve that confirms the selection
-    (and no warning)."""
+    converged (no warning). How few rounds it needs is
+    `test_pessimistic_policy_iteration_needs_few_backups`: where the iteration stops after a
+    sweep or two (values below tol), a sign change of v can cost policy iteration a round more."""
     R, V = RV
     Rt = R - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-1.0, 3.0)))
     Vt = np.clip(V - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-0.2, 0.5))),
@@ -759,7 +760,7 @@ def test_pessimistic_policy_iteration_reaches_the_iterations_fixed_point(RV, dat
         v_pi, pi = solve(R, V, Rt, Vt, solver="policy", **kw)
     gmax = max(float(np.max(V)), float(np.max(Vt)))
     np.testing.assert_allclose(v_pi, v_it, rtol=0, atol=2 * gmax / (1 - gmax) * 1e-12 + 1e-9)
-    assert pi["iterations"] <= it["iterations"] + 1
+    assert pi["converged"]
 
 
 @settings(max_examples=60, **SETTINGS)
