@@ -350,10 +350,10 @@ def test_her_whole_episode_window_is_the_window_of_length_T(T, seed):
     np.testing.assert_array_equal(whole, full)
     t = np.arange(T)
     assert np.all((src_whole > t) & (src_whole <= T))
-    if T >= 3:  # t = 0 reaches past any window of 1: over many draws its goal is sometimes s_T
+    if T >= 3:  # t = 0 reaches the far half of the episode (all 200 draws missing it: 2^-200)
         firsts = [her_goals(states, [-1.0], None, np.random.default_rng([seed, i]), 0.0)[1][0]
                   for i in range(200)]
-        assert max(firsts) == T
+        assert max(firsts) > T // 2
 
 
 @settings(deadline=None, max_examples=30)
