@@ -88,9 +88,9 @@ class Settings:
 
 
 # What `planner` trains with beyond the paper: the configuration measured best on CartPole
-# (RESULTS.md): half of the goals frontier goals, goal chaining, HER over the whole goal
-# episode and a quarter of the minibatch goals drawn uniformly from the buffer.
-BEYOND = dict(goals="mixed", chain=True, her_window=0, random_goals=0.25)
+# (RESULTS.md): half of the goals frontier goals, goal chaining, and a quarter of the
+# minibatch goals drawn uniformly from the buffer (HER's window stays the paper's K = 10).
+BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper).
 PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0,
              planner="paper")
