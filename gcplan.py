@@ -308,7 +308,7 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, sta
             if cfg.random_goal_p > 0:
                 random_goals(batch, buffer, cfg.random_goal_p, rng, reach)
             agent.update(batch)
-        hit = bool(reached(s, g, delta))
+        hit = bool(reach(s, g))
         ended = terminated or truncated
         if hit or ended or (max_steps is not None and len(actions) >= max_steps):
             break
@@ -387,7 +387,7 @@ def distance_calibration(agent, buffer, rng, pairs_per_k=128, far=40, short=20):
     k along a trajectory bounds the shortest distance from above, so a "false short"
     pair may have a real shortcut; on the planner's pairs it is the error that matters,
     an edge trusted that pi_g cannot take."""
-    pairs = {k: trajectory_pairs(buffer, k, pairs_per_k, rng) for k in CALIBRATION_K}
+    pairs = trajectory_pairs(buffer, CALIBRATION_K, pairs_per_k, rng)
     pairs = {k: ij for k, ij in pairs.items() if len(ij)}
     if not pairs:
         return {}

@@ -121,20 +121,25 @@ def random_goals(batch, buffer, p, rng, reached):
     return batch
 
 
-def trajectory_pairs(buffer, k, n, rng):
-    """Up to n index pairs (i, j) of stored transitions whose states lie exactly k steps
-    apart on one trajectory: s_j was reached from s_i by the k stored actions between
-    them. Consecutive stored transitions belong to one trajectory where the s' of the
-    first is the s of the second (goal episodes are stored whole, and a chained goal
-    episode starts where the last one ended); a reset breaks the trajectory."""
+def trajectory_pairs(buffer, ks, n, rng):
+    """For each k of `ks`, up to n index pairs (i, j) of stored transitions whose states
+    lie exactly k steps apart on one trajectory: s_j was reached from s_i by the k stored
+    actions between them. Consecutive stored transitions belong to one trajectory where
+    the s' of the first is the s of the second (goal episodes are stored whole, and a
+    chained goal episode starts where the last one ended); a reset breaks the trajectory.
+    Returns {k: (m, 2) array}; the trajectories are found once for all k."""
     order = (buffer.next - buffer.size + np.arange(buffer.size)) % buffer.capacity
     linked = np.all(buffer.s2[order[:-1]] == buffer.s[order[1:]], axis=1)
     trajectory = np.concatenate([[0], np.cumsum(~linked)])
-    starts = np.flatnonzero(trajectory[:-k] == trajectory[k:]) if 0 < k < buffer.size else []
-    if len(starts) == 0:
-        return np.empty((0, 2), np.int64)
-    pick = rng.choice(starts, size=min(n, len(starts)), replace=False)
-    return np.stack([order[pick], order[pick + k]], axis=1)
+    pairs = {}
+    for k in ks:
+        starts = np.flatnonzero(trajectory[:-k] == trajectory[k:]) if 0 < k < buffer.size else []
+        if len(starts) == 0:
+            pairs[k] = np.empty((0, 2), np.int64)
+            continue
+        pick = rng.choice(starts, size=min(n, len(starts)), replace=False)
+        pairs[k] = np.stack([order[pick], order[pick + k]], axis=1)
+    return pairs
 
 
 def farthest_points(points, n, scale, rng):

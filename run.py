@@ -288,8 +288,8 @@ def cartpole_step(env, states, action):
 
 
 def best_gc_return(env, delta, rng, goals=200, horizon=20, gamma=0.99, d_range=(1.0, 10.0)):
-    """The best possible goal-conditioned return E[gamma^T] on the paper's goals
-    (g = s_0 + d delta z from reset states, as `gc_evaluate` draws them) on CartPole,
+    """Beside Fig. 1a: the best possible goal-conditioned return E[gamma^T] on the paper's
+    goals (Sec. 4.1: g = s_0 + d delta z from reset states, as `gc_evaluate` draws them) on CartPole,
     which is deterministic: for each goal, an exhaustive search over all 2^horizon
     open-loop action sequences for the first step T at which g can be reached (0 if
     it cannot within `horizon` steps, so this is a lower bound of the best return)."""

@@ -394,14 +394,14 @@ def test_trajectory_pairs_are_k_steps_apart_on_one_trajectory_also_across_the_ri
                 s[1:], s[1:], np.zeros(len(t) - 1, bool))
     assert len(buf) == 50 and buf.next != 0  # the first trajectory was partly overwritten
     for k in (1, 5, 19, 24):
-        ij = trajectory_pairs(buf, k, 1000, np.random.default_rng(k))
+        ij = trajectory_pairs(buf, [k], 1000, np.random.default_rng(k))[k]
         a, b = buf.s[ij[:, 0], 0], buf.s[ij[:, 1], 0]
         assert len(ij) and np.all(b - a == k) and np.all(a // 100 == b // 100)
         # stored: the last 20 steps of trajectory 2 ... every stored start that has k steps after it
         stored = {int(x) for x in buf.s[:50, 0]}
         expected = {x for x in stored if x + k in stored and x // 100 == (x + k) // 100}
         assert {int(x) for x in a} == expected
-    assert len(trajectory_pairs(buf, 30, 10, np.random.default_rng(0))) == 0
+    assert len(trajectory_pairs(buf, [30], 10, np.random.default_rng(0))[30]) == 0
 
 
 def test_farthest_points_cover_the_set_and_keep_an_isolated_point():
