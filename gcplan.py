@@ -15,18 +15,20 @@ goals among the least visited states of the replay buffer (`frontier_goal`) and 
 chaining, a new goal episode going on from a reached goal (`goal_episode(start=...)`).
 """
 import json
+import math
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
 import mlp
 from mlp import MLP, Adam, polyak
-from replay import knn_density, random_goals, store_episode, trajectory_pairs
+from replay import random_goals, store_episode, trajectory_pairs
 
 
 @dataclass
-class Config:
-    """Hyperparameters; the defaults are the paper's (Sec. 4.1) unless noted."""
+class AgentConfig:
+    """The agent's hyperparameters: networks and training (Algorithm 1); the defaults are
+    the paper's (Sec. 4.1) unless noted. How it plans is planner.PlanConfig."""
     gamma: float = 0.99                 # discount, also the planner's (Appendix B)
     hidden: tuple = (400, 300)          # "two-layer ... 400, 300 neurons", as TD3
     lr: float = 1e-3                    # Adam, fixed
@@ -40,19 +42,12 @@ class Config:
     clipped: bool = True                # TD3-style target (Eq. 6) and planner (Eq. 7); False: Eq. 5/3
     buffer_size: int = 1_000_000        # replay capacity (not given in the paper)
     delta_steps: int = 2000             # random-action steps to measure delta (Sec. 4.1)
-    # Waypoint planning (Algorithm 2). The paper's planner: "iterate", no bounds, no cut-off.
-    plan_solver: str = "iterate"        # "iterate" (Eq. 3/7 as in the paper) or "policy"
-    plan_bounds: bool = False           # project R onto the bounds from the reward range
-    plan_max_segment: int = None        # k_max: trust only pairs with V >= gamma^k_max
-    plan_pessimistic: bool = False      # select and evaluate by the lowest backup of Q/Q', R/R'
     # Beyond the paper (Sec. 5, "Goal-selection", "Exploration problem"); defaults = paper.
     goals: str = "local"                # "local" g = s + d delta z; "frontier"; "mixed"
     frontier_p: float = 0.5             # "mixed": probability of a frontier goal
     goal_chain: bool = False            # after reaching g, continue from there (no reset)
     # Beyond the paper: train on the pairs the planner asks about (README, "Beyond the paper").
     random_goal_p: float = 0.0          # share of minibatch goals drawn uniformly from the buffer
-    plan_spread: int = 0                # W by farthest-point sampling from this many buffer
-                                        # states (0: N uniform buffer states, the paper)
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else."""
@@ -60,22 +55,21 @@ class Config:
             (0 < self.gamma < 1, f"gamma must lie in (0, 1), got {self.gamma}"),
             (self.goals in ("local", "frontier", "mixed"),
              f"goals must be 'local', 'frontier' or 'mixed', got {self.goals!r}"),
-            (self.plan_solver in ("iterate", "policy"),
-             f"plan_solver must be 'iterate' or 'policy', got {self.plan_solver!r}"),
-            (self.plan_max_segment is None or self.plan_max_segment >= 1,
-             f"plan_max_segment must be None or >= 1, got {self.plan_max_segment}"),
             (self.her_k is None or self.her_k >= 1, f"her_k must be None or >= 1, got {self.her_k}"),
             (0 <= self.her_p_keep <= 1 and 0 <= self.frontier_p <= 1 and 0 <= self.random_goal_p <= 1
              and 0 <= self.epsilon <= 1,
              "her_p_keep, frontier_p, random_goal_p and epsilon are probabilities in [0, 1]"),
-            (self.batch_size >= 1 and self.buffer_size >= 1 and self.delta_steps >= 1
-             and self.plan_spread >= 0, "batch_size, buffer_size, delta_steps must be positive, "
-             "plan_spread non-negative"),
+            (self.batch_size >= 1 and self.buffer_size >= 1 and self.delta_steps >= 1,
+             "batch_size, buffer_size and delta_steps must be positive"),
             (self.lr > 0 and 0 <= self.tau <= 1, f"need lr > 0 and tau in [0, 1], got {self.lr}, {self.tau}"),
         ]
         for ok, message in checks:
             if not ok:
-                raise ValueError(f"Config: {message}")
+                raise ValueError(f"AgentConfig: {message}")
+
+
+PLANNER_FIELDS_OF_OLD_FILES = ("plan_solver", "plan_bounds", "plan_max_segment",
+                               "plan_pessimistic", "plan_spread")
 
 
 # ---- goals (Sec. 4.1) ---------------------------------------------------------------
@@ -110,6 +104,24 @@ def frontier_goal(buffer, delta, rng, candidates=256, reference=4096, k=10):
     pool = buffer.sample_states(candidates, rng)
     ref = buffer.sample_states(reference, rng)
     return pool[int(np.argmin(knn_density(pool, ref, min(k, len(ref)), delta)))]
+
+
+def knn_density(points, reference, k, scale):
+    """The k-nearest-neighbour density estimate p(x) = k / (n c_d r_k(x)^d) at each of
+    `points`, r_k(x) being the distance from x to its k-th nearest neighbour among the
+    n `reference` states, in units of `scale` (per component; delta for goals), and c_d
+    the volume of the unit d-ball. Exact arithmetic on all (point, reference) pairs."""
+    points = np.asarray(points, np.float64) / scale
+    reference = np.asarray(reference, np.float64) / scale
+    n, d = reference.shape
+    if not 1 <= k <= n:
+        raise ValueError(f"need 1 <= k <= {n} (the reference states), got k={k}")
+    sq = (np.sum(points**2, 1)[:, None] - 2 * points @ reference.T
+          + np.sum(reference**2, 1)[None, :])
+    r_k = np.sqrt(np.maximum(np.partition(sq, k - 1, axis=1)[:, k - 1], 0.0))
+    unit_ball = np.pi ** (d / 2) / math.gamma(d / 2 + 1)
+    with np.errstate(divide="ignore"):
+        return k / (n * unit_ball * r_k**d)
 
 
 def choose_goal(s, buffer, delta, rng, cfg):
@@ -175,8 +187,8 @@ class Agent:
         # update per TD update serve both networks; Adam is elementwise, so this is exact.
         self.params, grad = mlp.join([net.online for net in nets])
         self.target_params, _ = mlp.join([net.target for net in nets])
+        self.grad = grad  # the gradients of Q and R, written by their backward passes
         self.opt = Adam([self.params], lr=cfg.lr)
-        self._grads = [grad]
 
     def q_values(self, s, g):
         """Q(s, ., g) for a batch (or one) of states and goals."""
@@ -224,13 +236,14 @@ class Agent:
             losses["loss_r"] = self.R.loss_grad(r_both[:B], [c[:B] for c in r_cache], a, y_r,
                                                 on_policy)
         if not all(np.isfinite(loss) for loss in losses.values()):
-            raise FloatingPointError(f"the TD loss diverged ({', '.join(f'{k} {v:.3g}' for k, v in losses.items())})")
-        self.opt.step(self._grads)
+            values = ", ".join(f"{name} {loss:.3g}" for name, loss in losses.items())
+            raise FloatingPointError(f"the TD loss diverged ({values})")
+        self.opt.step([self.grad])
         polyak(self.target_params, self.params, cfg.tau)
         return losses
 
     def save(self, path, **arrays):
-        """Save Q, Q', R, R', the Config and any arrays (waypoints, delta) to one `.npz`."""
+        """Save Q, Q', R, R', the AgentConfig and any arrays (waypoints, delta) to one `.npz`."""
         mlp.save(path, **self._networks(), **arrays, config=json.dumps(asdict(self.cfg)))
 
     def _networks(self):
@@ -242,8 +255,8 @@ class Agent:
 
     @classmethod
     def load(cls, path, **overrides):
-        """The agent saved by `save`, with its saved Config (fields in `overrides`
-        replaced, e.g. plan_bounds=True), and the other saved arrays. The optimizer state
+        """The agent saved by `save`, with its saved AgentConfig (fields in `overrides`
+        replaced, e.g. clipped=False), and the other saved arrays. The optimizer state
         is not kept: enough to plan, not to resume training. A file that holds no such
         agent raises one ValueError naming the file and the fault."""
         items = mlp.load(path)
@@ -253,10 +266,12 @@ class Agent:
         except (KeyError, ValueError):
             saved = None
         if not isinstance(saved, dict):
-            raise ValueError(f"{path}: no readable Config (not a saved agent?)")
-        unknown = sorted(set(saved) - {f.name for f in fields(Config)})
+            raise ValueError(f"{path}: no readable AgentConfig (not a saved agent?)")
+        # Files of the previous version also hold the planner's fields, now planner.PlanConfig.
+        saved = {k: v for k, v in saved.items() if k not in PLANNER_FIELDS_OF_OLD_FILES}
+        unknown = sorted(set(saved) - {f.name for f in fields(AgentConfig)})
         if unknown:  # a field this version does not know would change what the agent does
-            raise ValueError(f"{path}: Config fields {', '.join(unknown)} are unknown to this "
+            raise ValueError(f"{path}: AgentConfig fields {', '.join(unknown)} are unknown to this "
                              "version (saved by a newer one?)")
         missing = [n for n in ("Q", "Q_target") if not isinstance(items.get(n), MLP)]
         if missing or ("R" in items) != ("R_target" in items):
@@ -265,14 +280,14 @@ class Agent:
         Q = items["Q"]
         try:
             tuples = {k: tuple(saved[k]) for k in ("hidden", "goal_d") if k in saved}  # JSON lists
-            cfg = Config(**{**saved, **tuples, **overrides})
+            cfg = AgentConfig(**{**saved, **tuples, **overrides})
             agent = cls(Q.sizes[0] // 2, Q.sizes[-1], cfg, np.random.default_rng(0), "R" in items)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{path}: {e}") from None
         for name, net in agent._networks().items():
             if items[name].sizes != net.sizes:
                 raise ValueError(f"{path}: network {name} has sizes {items[name].sizes}, but Q's "
-                                 f"input and output and Config.hidden {cfg.hidden} need {net.sizes}")
+                                 f"input and output and AgentConfig.hidden {cfg.hidden} need {net.sizes}")
             net.flat[...] = items.pop(name).flat
         return agent, items
 

@@ -8,6 +8,7 @@ solved by iterating it (Eq. 3): the R-network is the reward model, the goal-cond
 value V_g(s) = E[gamma^T] the (state-dependent, multi-step) discount.
 """
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -157,36 +158,54 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
     return out
 
 
+@dataclass(frozen=True)
+class PlanConfig:
+    """The planner variant; the defaults are the paper's planner (Algorithm 2: Eq. 7 for an
+    agent trained with the TD3-style target, Eq. 3 without, iterated; every pair trusted)."""
+    solver: str = "iterate"       # "iterate" (Eq. 3/7 as in the paper) or "policy" (`solve`)
+    bounds: bool = False          # project R onto the bounds from V and the reward range
+    max_segment: int = None       # k_max: trust only pairs with V >= gamma^k_max
+    pessimistic: bool = False     # select and evaluate by the lowest backup of Q/Q', R/R'
+
+    def __post_init__(self):
+        if self.solver not in ("iterate", "policy"):
+            raise ValueError(f"solver must be 'iterate' or 'policy', got {self.solver!r}")
+        if self.max_segment is not None and not (isinstance(self.max_segment, int)
+                                                 and self.max_segment >= 1):
+            raise ValueError(f"max_segment must be None or an integer >= 1, got {self.max_segment}")
+
+
 class Planner:
     """Algorithm 2: pre-plan over the waypoints W, then act by re-planning at every step.
 
-    The Config (`cfg`, default the agent's) chooses the variant: `clipped` (Eq. 7, else
-    Eq. 3), `plan_solver` ("iterate" as in the paper, or "policy"), `plan_bounds`
-    (project R onto the bounds that V and the reward range `reward_range = (r_lo, r_hi)`
-    imply, `reward_bounds`), `plan_max_segment` k_max (trust only pairs with
-    V >= gamma^k_max) and `plan_pessimistic` (the online and target networks as an
-    ensemble of two, aggregated by the min, in pre-planning and acting; see `solve`).
-    `preplanned` may give `pair_values(agent, W, W)` already computed (with targets), so
-    that several variants share one pre-plan. With a cut-off, R, R' and Q' run only on the
-    pairs that can be selected (`pair_values`' `trust`), in the pre-plan and in acting.
+    The agent's training decides between Eq. 7 (`clipped`, with the target networks) and
+    Eq. 3; `plan` (a PlanConfig, default the paper's planner) chooses the rest: the
+    solver ("iterate" as in the paper, or "policy"), `bounds` (project R onto the bounds
+    that V and the reward range `reward_range = (r_lo, r_hi)` imply, `reward_bounds`),
+    `max_segment` k_max (trust only pairs with V >= gamma^k_max) and `pessimistic` (the
+    online and target networks as an ensemble of two, aggregated by the min, in
+    pre-planning and acting; see `solve`). `preplanned` may give
+    `pair_values(agent, W, W)` already computed (with targets), so that several variants
+    share one pre-plan. With a cut-off, R, R' and Q' run only on the pairs that can be
+    selected (`pair_values`' `trust`), in the pre-plan and in acting.
     """
 
-    def __init__(self, agent, waypoints, reward_range=None, cfg=None, preplanned=None,
+    def __init__(self, agent, waypoints, reward_range=None, plan=None, preplanned=None,
                  chunk_pairs=4096, all_pairs=False):
         self.agent, self.chunk_pairs = agent, chunk_pairs
-        self.cfg = cfg = agent.cfg if cfg is None else cfg
-        if cfg.plan_bounds and reward_range is None:
-            raise ValueError("plan_bounds needs the reward range (r_lo, r_hi)")
-        if cfg.plan_pessimistic and not cfg.clipped:
-            raise ValueError("plan_pessimistic needs the target networks (clipped=True)")
+        self.plan = plan = PlanConfig() if plan is None else plan
+        self.gamma, self.targets = agent.cfg.gamma, agent.cfg.clipped
+        if plan.bounds and reward_range is None:
+            raise ValueError("bounds need the reward range (r_lo, r_hi)")
+        if plan.pessimistic and not self.targets:
+            raise ValueError("the pessimistic planner needs an agent trained with the target "
+                             "networks (clipped=True)")
         if getattr(agent, "R", None) is None:
             raise ValueError("the planner needs a goal-conditioned agent with an R-network, "
                              "not the standard-RL baseline")
-        self.reward_range = reward_range if cfg.plan_bounds else None
+        self.reward_range = reward_range if plan.bounds else None
         self.W = self._states("waypoints", waypoints)
-        self.targets = cfg.clipped
-        k_max = cfg.plan_max_segment
-        self.trust = None if k_max is None else cfg.gamma ** k_max
+        self.trust = None if plan.max_segment is None else self.gamma ** plan.max_segment
         self.all_pairs = all_pairs
         if preplanned is None:
             pv = self.pairs(self.W, self.targets)
@@ -194,7 +213,7 @@ class Planner:
             pv = self._project({k: np.array(x) for k, x in preplanned.items()})
         targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
         self.v, self.info = solve(pv["R"], pv["V"], *targets, edges=self.trusted(pv),
-                                  solver=cfg.plan_solver, pessimistic=cfg.plan_pessimistic,
+                                  solver=plan.solver, pessimistic=plan.pessimistic,
                                   return_info=True)
 
     def _states(self, name, S):
@@ -215,11 +234,11 @@ class Planner:
         return self._project(pair_values(self.agent, S, self.W, targets, self.chunk_pairs, trust))
 
     def _project(self, pv):
-        """With plan_bounds, R (and R') clipped in place to the bounds that V (V') implies."""
+        """With `bounds`, R (and R') clipped in place to the bounds that V (V') implies."""
         if self.reward_range is not None:
             for r, v in (("R", "V"), ("R_target", "V_target")):
                 if r in pv:
-                    lower, upper = reward_bounds(pv[v], *self.reward_range, self.cfg.gamma)
+                    lower, upper = reward_bounds(pv[v], *self.reward_range, self.gamma)
                     np.clip(pv[r], lower, upper, out=pv[r])
         return pv
 
@@ -234,10 +253,10 @@ class Planner:
         waypoints (the selecting backups of `backups`); returns its index, its value (the
         evaluating backup at it) and the pair values of s. The target networks run only
         where they are needed."""
-        targets = self.targets and (evaluate or self.cfg.plan_pessimistic)
+        targets = self.targets and (evaluate or self.plan.pessimistic)
         pv = self.pairs(self._states("the state", np.reshape(s, (1, -1))), targets)
         select, evaluation = backups(pv["R"], pv["V"], pv.get("R_target"), pv.get("V_target"),
-                                     self.cfg.plan_pessimistic, self.trusted(pv))
+                                     self.plan.pessimistic, self.trusted(pv))
         j, value = plan_step(select, evaluation, self.v)
         return int(j[0]), float(value[0]), pv
 
@@ -259,7 +278,7 @@ def plan_episode(env, planner, seed):
     Returns (undiscounted external return, discounted return sum_t gamma^t r_t, and the
     planner's estimate V(s_0) of the latter, Sec. 4.3)."""
     s, _ = env.reset(seed=seed)
-    estimate, gamma = planner.value(s), planner.cfg.gamma
+    estimate, gamma = planner.value(s), planner.gamma
     total, discounted, discount, done = 0.0, 0.0, 1.0, False
     while not done:
         s, r, terminated, truncated, _ = env.step(planner.act(s))

@@ -5,12 +5,7 @@ environment, `r_g = 1[s' reached g]` the goal-conditioned reward of Sec. 3.2.
 `terminated` is the environment's own termination only: a time-limit truncation is
 stored as non-terminal, because "to maintain the Markovity, when making updates we
 treat terminating transitions due to timeout as non-terminating transitions" (Sec. 4.1).
-
-`knn_density` serves goal selection from the buffer (Sec. 5, "Goal-selection"; beyond
-the paper's experiments): goals among the visited states that are rarely visited.
 """
-import math
-
 import numpy as np
 
 
@@ -155,22 +150,4 @@ def farthest_points(points, n, scale, rng):
         chosen.append(int(np.argmax(dist)))
         np.minimum(dist, np.sum((x - x[chosen[-1]]) ** 2, axis=1), out=dist)
     return np.asarray(points)[chosen]
-
-
-def knn_density(points, reference, k, scale):
-    """The k-nearest-neighbour density estimate p(x) = k / (n c_d r_k(x)^d) at each of
-    `points`, r_k(x) being the distance from x to its k-th nearest neighbour among the
-    n `reference` states, in units of `scale` (per component; delta for goals), and c_d
-    the volume of the unit d-ball. Exact arithmetic on all (point, reference) pairs."""
-    points = np.asarray(points, np.float64) / scale
-    reference = np.asarray(reference, np.float64) / scale
-    n, d = reference.shape
-    if not 1 <= k <= n:
-        raise ValueError(f"need 1 <= k <= {n} (the reference states), got k={k}")
-    sq = (np.sum(points**2, 1)[:, None] - 2 * points @ reference.T
-          + np.sum(reference**2, 1)[None, :])
-    r_k = np.sqrt(np.maximum(np.partition(sq, k - 1, axis=1)[:, k - 1], 0.0))
-    unit_ball = np.pi ** (d / 2) / math.gamma(d / 2 + 1)
-    with np.errstate(divide="ignore"):
-        return k / (n * unit_ball * r_k**d)
 

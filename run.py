@@ -47,10 +47,10 @@ from multiprocessing import get_context
 import gymnasium as gym
 import numpy as np
 
-from gcplan import (CALIBRATION_K, Agent, Config, distance_calibration, dqn_episode,
+from gcplan import (CALIBRATION_K, Agent, AgentConfig, distance_calibration, dqn_episode,
                     dqn_evaluate, gc_evaluate, goal_episode, goal_scale, reached, sample_goal)
 from mlp import atomic_write
-from planner import Planner, pair_values, plan_episode
+from planner import PlanConfig, Planner, pair_values, plan_episode
 from replay import ReplayBuffer, farthest_points
 
 
@@ -65,7 +65,7 @@ METRICS = ("gc_return", "external_return", "gc_value_true", "gc_value_est",
 
 
 @dataclass
-class Settings:
+class Experiment:
     """One experiment: what is trained, for how long, and how it is evaluated."""
     env: str = "cartpole"
     steps: int = 50_000          # environment steps (= updates) per method and seed
@@ -102,26 +102,26 @@ PRESETS = {
 QUICK = dict(steps=600, eval_every=300, seeds=2, waypoints=40, plan_episodes=2,
              gc_episodes=10, hidden=(32, 32), oracle_goals=0)
 
-PLANNERS = {  # the planner variants of --planner, --ablation and `replan` (Config fields)
-    "paper": {},                                           # Eq. 7, iterated, as in the paper
-    "bounds": dict(plan_bounds=True),                      # + R projected onto its bounds
-    "bounds+cutoff": dict(plan_bounds=True, plan_max_segment=20),      # + trusted pairs only
-    "bounds+cutoff+policy": dict(plan_bounds=True, plan_max_segment=20,
-                                 plan_solver="policy"),    # + Eq. 7 by policy iteration
-    "bounds+cutoff+pessimistic": dict(plan_bounds=True, plan_max_segment=20,
-                                      plan_pessimistic=True),  # + the min selects, too
+PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
+    "paper": PlanConfig(),                                 # Eq. 7, iterated, as in the paper
+    "bounds": PlanConfig(bounds=True),                     # + R projected onto its bounds
+    "bounds+cutoff": PlanConfig(bounds=True, max_segment=20),          # + trusted pairs only
+    "bounds+cutoff+policy": PlanConfig(bounds=True, max_segment=20,
+                                       solver="policy"),   # + Eq. 7 by policy iteration
+    "bounds+cutoff+pessimistic": PlanConfig(bounds=True, max_segment=20,
+                                            pessimistic=True),  # + the min selects, too
 }
 
 # ---- one seed ------------------------------------------------------------------------
 
 def beyond_paper(s):
-    """Whether `planner` trains or plans differently from the paper under the settings s."""
+    """Whether `planner` trains or plans differently from the paper in the experiment s."""
     return (s.goals != "local" or s.chain or s.her_window != 10 or s.random_goals > 0
             or s.spread > 0)
 
 
 def methods_of(s):
-    """The methods trained under the settings s (Sec. 4.2, and Sec. 4.3 with --bias); with
+    """The methods trained in the experiment s (Sec. 4.2, and Sec. 4.3 with --bias); with
     options beyond the paper also `planner_paper`, the paper's exact setting."""
     beyond = beyond_paper(s)
     return (["planner", "dqn"] + (["planner_noclip"] if s.bias else [])
@@ -131,37 +131,37 @@ def methods_of(s):
 def run_method(spec):
     """Train and evaluate one method for one seed, saving a goal-conditioned agent;
     returns the metric rows {seed, method, step, metric, value}. Deterministic in the
-    seed: spec = {"settings": asdict(Settings), "seed": int, "method": str, "out": folder}."""
-    s, seed = Settings(**spec["settings"]), spec["seed"]
+    seed: spec = {"settings": asdict(Experiment), "seed": int, "method": str, "out": folder}."""
+    s, seed = Experiment(**spec["settings"]), spec["seed"]
     delta = goal_scale(gym.make(ENVS[s.env]), np.random.default_rng([seed, 0]),
-                       Config().delta_steps)
+                       AgentConfig().delta_steps)
     return train_method(spec["method"], s, seed, delta, spec["out"])
 
 
 def run_seed(spec):
     """Every method of one seed, one after the other: spec as for `run_method`, without
     "method". The experiment runs the (seed, method) pairs in parallel instead."""
-    return [row for method in methods_of(Settings(**spec["settings"]))
+    return [row for method in methods_of(Experiment(**spec["settings"]))
             for row in run_method({**spec, "method": method})]
 
 
-def planner_config(cfg, name):
-    """cfg with the planner fields (plan_*) of the variant PLANNERS[name], the others at
-    their defaults."""
-    default = {f.name: getattr(Config(), f.name) for f in fields(Config) if f.name.startswith("plan_")}
-    return replace(cfg, **{**default, **PLANNERS[name]})
-
-
 def make_config(s, method):
-    """The gcplan.Config that `method` trains with under the settings s: `planner_paper`
-    is the paper's exact setting (its goals, HER window, waypoints and planner)."""
+    """The agent's AgentConfig for `method` under the experiment s: how it trains (Algorithm 1).
+    `planner_paper` trains as in the paper (its goals and HER window)."""
     if method == "planner_paper":
-        return Config(hidden=tuple(s.hidden), **PLANNERS["paper"])
-    clipped = method != "planner_noclip"
-    planner = {**PLANNERS[s.planner], **({} if clipped else {"plan_pessimistic": False})}
-    return Config(hidden=tuple(s.hidden), clipped=clipped, **planner, goals=s.goals,
-                  goal_chain=s.chain, her_k=s.her_window or None, random_goal_p=s.random_goals,
-                  plan_spread=s.spread)
+        return AgentConfig(hidden=tuple(s.hidden))
+    return AgentConfig(hidden=tuple(s.hidden), clipped=method != "planner_noclip", goals=s.goals,
+                  goal_chain=s.chain, her_k=s.her_window or None, random_goal_p=s.random_goals)
+
+
+def plan_config(s, method):
+    """How `method`'s agent plans (Algorithm 2) under the experiment s: the variant
+    s.planner, the paper's planner for `planner_paper`; without target networks
+    (`planner_noclip`) the pessimistic backup has no second member and is left out."""
+    if method == "planner_paper":
+        return PLANNERS["paper"]
+    plan = PLANNERS[s.planner]
+    return replace(plan, pessimistic=False) if method == "planner_noclip" else plan
 
 
 def train_method(method, s, seed, delta, out):
@@ -224,8 +224,9 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
         return {method: {"external_return": dqn_evaluate(env, agent, rng, s.plan_episodes),
                          "train_terminations": terminations}}, None
     gc_true, gc_est = gc_evaluate(env, agent, delta, rng, s.gc_episodes)
-    if agent.cfg.plan_spread:  # beyond the paper: W spread out over the visited states
-        pool = buffer.sample_states(max(agent.cfg.plan_spread, s.waypoints), rng)
+    spread = 0 if method == "planner_paper" else s.spread
+    if spread:  # beyond the paper: W spread out over the visited states
+        pool = buffer.sample_states(max(spread, s.waypoints), rng)
         waypoints = farthest_points(pool, s.waypoints, delta, rng)
     else:
         waypoints = buffer.sample_states(s.waypoints, rng)
@@ -233,18 +234,18 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     t = time.perf_counter()
     preplanned = pair_values(agent, waypoints, waypoints, targets=agent.cfg.clipped)
     preplan_s = time.perf_counter() - t
-    variants = {method: agent.cfg}
+    variants = {method: plan_config(s, method)}
     if method == "planner":  # every variant with --ablation; else the paper's planner, unless
         # the run shows it already, on the paper's agents (planner_paper)
         names = PLANNERS if s.ablation else ([] if beyond_paper(s) else ["paper"])
-        variants.update({f"planner:{k}": planner_config(agent.cfg, k) for k in names})
+        variants.update({f"planner:{k}": PLANNERS[k] for k in names})
     results = {}
-    for name, cfg in variants.items():
-        same = [k for k in results if variants[k] == cfg]  # e.g. the default in --ablation
+    for name, plan in variants.items():
+        same = [k for k in results if variants[k] == plan]  # e.g. the default in --ablation
         if same:
             results[name] = dict(results[same[0]])
             continue
-        results[name] = plan_evaluate(agent, cfg, waypoints, buffer.reward_range(), preplanned,
+        results[name] = plan_evaluate(agent, plan, waypoints, buffer.reward_range(), preplanned,
                                       env, seeds)
         results[name]["plan_seconds"] += preplan_s
     results[method].update(gc_return=gc_true, gc_value_true=gc_true, gc_value_est=gc_est,
@@ -253,8 +254,8 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     return results, waypoints
 
 
-def plan_evaluate(agent, cfg, waypoints, reward_range, preplanned, env, seeds):
-    """Waypoint planning (Algorithm 2) with the planner variant `cfg`: one episode per
+def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds):
+    """Waypoint planning (Algorithm 2) with the planner variant `plan`: one episode per
     seed, re-planning at every step (Sec. 4.2). Mean return, the discounted return and
     the planner's estimate V(s_0) of it (Sec. 4.3), whether the DP converged, and the
     seconds of the DP and the episodes."""
@@ -262,7 +263,7 @@ def plan_evaluate(agent, cfg, waypoints, reward_range, preplanned, env, seeds):
     t = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
-        planner = Planner(agent, waypoints, reward_range, cfg=cfg, preplanned=preplanned)
+        planner = Planner(agent, waypoints, reward_range, plan, preplanned=preplanned)
     runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
     return {"external_return": float(runs[:, 0].mean()), "ext_value_true": float(runs[:, 1].mean()),
             "ext_value_est": float(runs[:, 2].mean()),
@@ -402,18 +403,35 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
 BAND = "mean over seeds; band: +-1 std, cut to the seeds' min-max"
 
 
+def _pyplot():
+    """matplotlib.pyplot, imported only to draw: it takes 0.5 s to import, which every
+    worker process would pay."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _save(fig, ax, path, title, xlabel, ylabel, legend):
+    """Label, grid and write one figure, then close it; `legend`: ax.legend's options."""
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.legend(**legend)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    _pyplot().close(fig)
+
+
 def draw_calibration(table, out, env_name):
     """Predicted against true distance (`gcplan.distance_calibration`) at the last
     evaluation: the median log_gamma V of stored-state pairs k steps apart on one
     trajectory, per method, mean +- std over seeds; the diagonal is a perfect Q."""
-    import matplotlib  # here, as in draw_figures: pyplot takes 0.5 s to import
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     methods = sorted({m for m, k in table if k.startswith("calib_d_k")})
     if not methods:
         return []
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = _pyplot().subplots(figsize=(6, 4))
     for method in methods:
         ks, means, stds, n = [], [], [], 0
         for k in CALIBRATION_K:
@@ -427,44 +445,30 @@ def draw_calibration(table, out, env_name):
     ax.plot([1, CALIBRATION_K[-1]], [1, CALIBRATION_K[-1]], "k:", label="perfect: d = k")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_title(f"{ENVS[env_name]}: distances log_gamma V at the last evaluation")
-    ax.set_xlabel("true steps k between the states (same trajectory)")
-    ax.set_ylabel("predicted steps log V / log gamma")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "calibration.png"), dpi=80)
-    plt.close(fig)
+    _save(fig, ax, os.path.join(out, "calibration.png"),
+          f"{ENVS[env_name]}: distances log_gamma V at the last evaluation",
+          "true steps k between the states (same trajectory)", "predicted steps log V / log gamma",
+          dict(fontsize=8))
     return ["calibration.png"]
 
 
 def draw_figures(table, out, env_name):
     """The paper's panels, x = training steps: per method the mean over seeds and a band
     of +-1 std within the seeds' range (`_curve`); each line names its method and seeds."""
-    import matplotlib  # here: pyplot takes 0.5 s to import, which every worker would pay
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     written = []
     ablation = any(m.startswith("planner:") and m != "planner:paper" for m, _ in table)
     for name, title, ylabel, lines in FIGURES:
         present = [(m, k, label) for m, k, label in lines if (m, k) in table]
         if not present or (name.startswith("ablation_") and not ablation):
             continue
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = _pyplot().subplots(figsize=(6, 4))
         for method, metric, label in present:
             x, mean, lo, hi = _curve(table[(method, metric)])
             line, = ax.plot(x, mean, "--" if metric.endswith("_est") else "-",
                             label=f"{method}, {label} ({len(table[(method, metric)])} seeds)")
             ax.fill_between(x, lo, hi, alpha=0.25, color=line.get_color())
-        ax.set_title(f"{ENVS.get(env_name, env_name)}: {title}")
-        ax.set_xlabel("training steps")
-        ax.set_ylabel(ylabel)
-        ax.legend(fontsize=7, title=BAND, title_fontsize=7)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, name), dpi=80)
-        plt.close(fig)
+        _save(fig, ax, os.path.join(out, name), f"{ENVS[env_name]}: {title}", "training steps",
+              ylabel, dict(fontsize=7, title=BAND, title_fontsize=7))
         written.append(name)
     return written + draw_calibration(table, out, env_name)
 
@@ -586,7 +590,7 @@ def _env_error(name):
 
 
 def parse_settings(argv):
-    """Settings from the command line: the environment's preset, then --quick, then flags;
+    """The Experiment from the command line: the environment's preset, then --quick, then flags;
     the run folder (created, empty) and the Dask scheduler's address or None."""
     p = _Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("env", help="cartpole | mountaincar | a gymnasium id, e.g. Acrobot-v1")
@@ -601,7 +605,7 @@ def parse_settings(argv):
     p.add_argument("--gc-episodes", type=int, help="goal episodes per evaluation")
     p.add_argument("--bias", action="store_true", default=None, help="add the Sec. 4.3 study")
     p.add_argument("--planner", choices=tuple(PLANNERS),
-                   help=f"the planner variant (default: {Settings.planner})")
+                   help=f"the planner variant (default: {Experiment.planner})")
     p.add_argument("--ablation", action="store_true", default=None,
                    help="also evaluate every planner variant on the same agents")
     p.add_argument("--goals", choices=("local", "frontier", "mixed"),
@@ -622,9 +626,9 @@ def parse_settings(argv):
     if a.env not in ENVS and (error := _env_error(a.env)):
         raise SystemExit(_fail(error))
     preset = PRESETS.get(a.env, dict(steps=50_000, eval_every=10_000, seeds=3))  # the paper's
-    s = replace(Settings(env=a.env), **{**preset, **(QUICK if a.quick else {}),
+    s = replace(Experiment(env=a.env), **{**preset, **(QUICK if a.quick else {}),
                                         **(PAPER if a.paper else {})})
-    given = {f.name: getattr(a, f.name) for f in fields(Settings)
+    given = {f.name: getattr(a, f.name) for f in fields(Experiment)
              if getattr(a, f.name, None) is not None and f.name != "env"}
     s = replace(s, **given)
     if isinstance(s.seeds, int):  # a preset's count
@@ -844,7 +848,9 @@ def run_experiment(s, out, scheduler=None):
             config = {"settings": asdict(s), "seeds": list(s.seeds), "scheduler": scheduler,
                       "jobs": None if scheduler else jobs,
                       "blas_threads": None if scheduler else threads,
-                      "gcplan.Config": {m: asdict(make_config(s, m)) for m in methods},
+                      "gcplan.AgentConfig": {m: asdict(make_config(s, m)) for m in methods},
+                      "planner.PlanConfig": {m: asdict(plan_config(s, m)) for m in methods
+                                             if m != "dqn"},
                       "versions": _versions(), "command": sys.argv, "started": time.strftime("%c")}
             _write_atomic(os.path.join(out, "config.json"), json.dumps(config, indent=2))
             t0 = time.time()
@@ -961,12 +967,11 @@ def replan_one(task):
 
     path, env_id, variant, episodes = task
     agent, arrays = Agent.load(path)
-    agent.cfg = planner_config(agent.cfg, variant)
     env = gym.make(env_id)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
         t = time.perf_counter()
-        planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]))
+        planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]), PLANNERS[variant])
         preplan = time.perf_counter() - t
     runs = np.array([plan_episode(env, planner, 10_000 + i) for i in range(episodes)])
     return {"path": path, "variant": variant, "return": runs[:, 0].mean(),
@@ -1078,7 +1083,7 @@ def _bench_agent(quick, seed=0):
 
     env = gym.make("CartPole-v1")
     rng = np.random.default_rng(seed)
-    cfg = Config(hidden=QUICK["hidden"]) if quick else Config()
+    cfg = AgentConfig(hidden=QUICK["hidden"]) if quick else AgentConfig()
     agent = Agent(4, 2, cfg, rng)
     return env, agent, ReplayBuffer(100_000, 4), goal_scale(env, rng, cfg.delta_steps), rng
 
@@ -1110,6 +1115,64 @@ def bench_training(quick, agent_path=None):
         gemm = _timed(lambda: [a @ b for _ in range(repeat)], 5 if quick else 20)
         out[f"sgemm_gflops_1thread_rows{rows}"] = 2 * rows * 400 * 300 * repeat / gemm[0] / 1e9
     return out
+
+
+def bench_torch_update(quick):
+    """Updates/s of the same update (Agent.update: Q and R with their targets, clipped
+    Double-DQN targets, R on-policy only) written in PyTorch with one fused Adam over Q and
+    R and flush-to-zero, 1 thread: the reference the NumPy update is measured against.
+    None when torch is not installed (optional, not in requirements.txt)."""
+    try:
+        import torch  # optional: only this reference needs it, and importing it takes ~1 s
+    except ImportError:
+        return None
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    torch.manual_seed(0)
+    env, agent, buffer, delta, rng = _bench_agent(quick)
+    _train_steps(env, agent, buffer, delta, rng, 300 if quick else 3000)
+    cfg, B = agent.cfg, agent.cfg.batch_size
+
+    def net():
+        sizes, layers = (8, *cfg.hidden, 2), []
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            layers += [torch.nn.Linear(fan_in, fan_out), torch.nn.ReLU()]
+        return torch.nn.Sequential(*layers[:-1])
+    Q, R = net(), net()
+    Qt, Rt = net().requires_grad_(False), net().requires_grad_(False)
+    Qt.load_state_dict(Q.state_dict()), Rt.load_state_dict(R.state_dict())
+    online = list(Q.parameters()) + list(R.parameters())
+    target = list(Qt.parameters()) + list(Rt.parameters())
+    opt = torch.optim.Adam(online, lr=cfg.lr, fused=True)
+    rows = torch.arange(B)
+
+    def update(b):
+        x, x2 = torch.cat([b["s"], b["g"]], 1), torch.cat([b["s2"], b["g"]], 1)
+        q_both, r_both = Q(torch.cat([x, x2])), R(torch.cat([x, x2]))
+        with torch.no_grad():
+            q_next, r_next = q_both[B:], r_both[B:]
+            a_next = q_next.argmax(1)
+            discount = cfg.gamma * (1 - b["done"])
+            y_q = b["r_g"] + discount * torch.minimum(q_next[rows, a_next], Qt(x2)[rows, a_next])
+            y_r = b["r"] + discount * torch.minimum(r_next[rows, a_next], Rt(x2)[rows, a_next])
+            on_policy = (b["a"] == q_both[:B].argmax(1)).float()
+        loss = (torch.mean((q_both[:B][rows, b["a"]] - y_q) ** 2)
+                + torch.mean(on_policy * (r_both[:B][rows, b["a"]] - y_r) ** 2))
+        opt.zero_grad(set_to_none=False)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(target, online, cfg.tau)  # theta' <- theta' + tau (theta - theta')
+
+    batches = []
+    for _ in range(300 if quick else 3000):
+        b = buffer.sample(B, rng)
+        batches.append({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in
+                        dict(s=b["s"], g=b["g"], s2=b["s2"], r=b["r"], r_g=b["r_g"],
+                             a=b["a"].astype(np.int64),
+                             done=(b["terminated"] | (b["r_g"] == 1)).astype(np.float32)).items()})
+    t = _timed(lambda: [update(b) for b in batches], 2 if quick else 5)
+    return len(batches) / t[0]
 
 
 def bench_parallel(quick):
@@ -1152,27 +1215,27 @@ def bench_planning(quick, agent_path):
                     f"preplan_peak_mb_N{n}": peak / 2**20 - result_mb})
     n = sizes_n[-2] if not quick else sizes_n[-1]  # N = 1000 (200 with --quick)
     W = states[:n]
-    default = planner_config(agent.cfg, Settings.planner)
-    trust = default.gamma ** default.plan_max_segment
+    default = PLANNERS[Experiment.planner]
+    trust = agent.cfg.gamma ** default.max_segment
     own = _timed(lambda: pair_values(agent, W, W, trust=trust), 1 if quick else 3)
     usable = pair_values(agent, W, W, trust=trust)["usable"]
     out.update({f"preplan_default_s_N{n}": own[0], f"preplan_default_usable_N{n}": float(usable.mean())})
     pv = pair_values(agent, W, W)
     planners = {}
-    for dp_key, act_key, cfg in (("dp", "act_ms_default", default),
-                                 ("dp_policy", "act_ms_default_policy", replace(default, plan_solver="policy")),
-                                 ("dp_paper", "act_ms", planner_config(agent.cfg, "paper"))):
+    for dp_key, act_key, plan in (("dp", "act_ms_default", default),
+                                 ("dp_policy", "act_ms_default_policy", replace(default, solver="policy")),
+                                 ("dp_paper", "act_ms", PLANNERS["paper"])):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # reported as dp_converged
             t = time.perf_counter()  # the DP, and R's projection onto its bounds if any
-            planner = planners[dp_key] = Planner(agent, W, (1.0, 1.0), cfg=cfg, preplanned=pv)
+            planner = planners[dp_key] = Planner(agent, W, (1.0, 1.0), plan, preplanned=pv)
             dp = time.perf_counter() - t
         info = planner.info
         act = _timed(lambda: planner.act(states[-1]), 5 if quick else 50)
         out.update({f"{dp_key}_ms_per_iter_N{n}": 1e3 * dp / info["iterations"], f"{dp_key}_s_N{n}": dp,
                     f"{dp_key}_iters_N{n}": info["iterations"],
                     f"{dp_key}_converged_N{n}": info["converged"], f"{act_key}_N{n}": 1e3 * act[0]})
-    reference = Planner(agent, W, (1.0, 1.0), cfg=replace(default, plan_solver="policy"),
+    reference = Planner(agent, W, (1.0, 1.0), replace(default, solver="policy"),
                         preplanned=pv, all_pairs=True)
     out[f"act_ms_default_all_pairs_N{n}"] = 1e3 * _timed(lambda: reference.act(states[-1]),
                                                          5 if quick else 50)[0]
@@ -1198,6 +1261,7 @@ def bench(quick, out_path="bench.json"):
             agent_path = os.path.join(tmp, "agent.npz")
             r = _in_process(bench_training, quick, agent_path)[0]
             r.update(_in_process(bench_planning, quick, agent_path, threads=cores)[0])
+        r["torch_updates_per_s"] = _in_process(bench_torch_update, quick)[0]
         one = _in_process(bench_parallel, quick)[0]
         both = _in_process(bench_parallel, quick, processes=2)
         return {**r, "parallel_steps_per_s_1": one, "parallel_steps_per_s_2": sum(both),
@@ -1211,6 +1275,11 @@ def bench(quick, out_path="bench.json"):
              f"[{r['updates_per_s_min']:.0f}, {r['updates_per_s_max']:.0f}]"),
             ("training loop of Algorithm 1, 1 thread", f"{r['steps_per_s']:.0f} steps/s",
              f"{r['steps_per_s'] / r['updates_per_s']:.0%} of update rate"),
+            ("the same update in PyTorch (fused Adam, flush-to-zero), 1 thread",
+             "not installed" if r["torch_updates_per_s"] is None
+             else f"{r['torch_updates_per_s']:.0f} updates/s",
+             "" if r["torch_updates_per_s"] is None
+             else f"NumPy {r['updates_per_s'] / r['torch_updates_per_s']:.2f}x PyTorch"),
             (f"sgemm 4096x400 @ 400x300, {cores} threads", f"{r['sgemm_gflops']:.0f} GFLOP/s", ""),
             ("sgemm 4096x400 @ 400x300, 1 thread", f"{r['sgemm_gflops_1thread_rows4096']:.0f} GFLOP/s",
              f"32x400 @ 400x300 (the update's): {r['sgemm_gflops_1thread_rows32']:.0f} GFLOP/s")]
@@ -1220,7 +1289,7 @@ def bench(quick, out_path="bench.json"):
                      f"{r[f'preplan_gflops_N{n}'] / r['sgemm_gflops']:.0%} of sgemm, "
                      f"peak +{r[f'preplan_peak_mb_N{n}']:.0f} MB"))
     n = 200 if quick else 1000
-    rows += [(f"waypoint DP N={n}, default planner ({Settings.planner})",
+    rows += [(f"waypoint DP N={n}, default planner ({Experiment.planner})",
               f"{r[f'dp_ms_per_iter_N{n}']:.2f} ms/iteration",
               f"{r[f'dp_iters_N{n}']} iterations, converged {r[f'dp_converged_N{n}']}"),
              (f"waypoint DP N={n}, paper's planner (Eq. 7, iterate)",
@@ -1228,8 +1297,18 @@ def bench(quick, out_path="bench.json"):
               f"{r[f'dp_paper_iters_N{n}']} iterations, converged {r[f'dp_paper_converged_N{n}']}"),
              (f"acting N={n} (Algorithm 2 step), paper's planner", f"{r[f'act_ms_N{n}']:.1f} ms/step",
               "Q and R online"),
-             (f"acting N={n}, default planner ({Settings.planner})",
-              f"{r[f'act_ms_default_N{n}']:.1f} ms/step", "all four networks"),
+             (f"acting N={n}, default planner ({Experiment.planner})",
+              f"{r[f'act_ms_default_N{n}']:.1f} ms/step",
+              f"R, Q', R' on the selectable pairs only; on every pair: "
+              f"{r[f'act_ms_default_all_pairs_N{n}']:.1f} ms"),
+             (f"pre-plan N={n}, default planner", f"{r[f'preplan_default_s_N{n}']:.2f} s",
+              f"R, Q', R' on the {r[f'preplan_default_usable_N{n}']:.0%} of pairs that can be "
+              f"selected"),
+             (f"waypoint DP N={n}, default planner by policy iteration",
+              f"{r[f'dp_policy_s_N{n}']:.2f} s",
+              f"{r[f'dp_policy_iters_N{n}']} policy steps; value iteration: "
+              f"{r[f'dp_s_N{n}']:.2f} s; actions that differ on 200 states: "
+              f"{r[f'dp_policy_actions_differ_N{n}']}"),
              ("two seeds in parallel vs one", f"{r['parallel_speedup']:.2f}x",
               f"{r['parallel_steps_per_s_2']:.0f} vs {r['parallel_steps_per_s_1']:.0f} steps/s")]
     print(f"| measurement | value | notes |\n|---|---|---|")

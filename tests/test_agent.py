@@ -7,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gcplan
-from gcplan import Agent, Config, dqn_episode, goal_episode, goal_scale, reached, sample_goal
+from gcplan import (Agent, AgentConfig, dqn_episode, goal_episode, goal_scale, knn_density, reached,
+                    sample_goal)
 from replay import ReplayBuffer
 
 
@@ -113,7 +114,7 @@ B, STATE_DIM, N_ACTIONS = 8, 2, 3
 
 
 def make_agent(clipped, seed, goal_conditioned=True, lr=1e-3, tau=0.1, gamma=0.9):
-    cfg = Config(hidden=(5,), gamma=gamma, lr=lr, tau=tau, batch_size=B, clipped=clipped)
+    cfg = AgentConfig(hidden=(5,), gamma=gamma, lr=lr, tau=tau, batch_size=B, clipped=clipped)
     rng = np.random.default_rng(seed)
     agent = Agent(STATE_DIM, N_ACTIONS, cfg, rng, goal_conditioned=goal_conditioned)
     # Targets that differ from the online networks, so that min(Q, Q') and argmax over Q vs
@@ -387,7 +388,7 @@ def test_goal_episode_cartpole():
     limit = 12  # a short time limit, so some episodes end by truncation
     env = gym.make("CartPole-v1", max_episode_steps=limit)
     rng = np.random.default_rng(0)
-    cfg = Config(hidden=(16,), batch_size=8, her_k=4, epsilon=0.3)
+    cfg = AgentConfig(hidden=(16,), batch_size=8, her_k=4, epsilon=0.3)
     agent = Agent(4, 2, cfg, rng)
     delta = goal_scale(env, rng, steps=300)
     buf = ReplayBuffer(5000, 4)
@@ -433,7 +434,7 @@ def test_goal_episode_cartpole():
 def test_goal_episode_max_steps_and_no_learning():
     env = gym.make("CartPole-v1")
     rng = np.random.default_rng(4)
-    cfg = Config(hidden=(8,), batch_size=4)
+    cfg = AgentConfig(hidden=(8,), batch_size=4)
     agent = Agent(4, 2, cfg, rng)
     delta = np.full(4, 1e-4, np.float32)  # goals (almost) never reached
     buf = ReplayBuffer(100, 4)
@@ -452,7 +453,7 @@ def test_dqn_episode_cartpole():
     limit = 15
     env = gym.make("CartPole-v1", max_episode_steps=limit)
     rng = np.random.default_rng(1)
-    cfg = Config(hidden=(16,), batch_size=8, epsilon=0.5)
+    cfg = AgentConfig(hidden=(16,), batch_size=8, epsilon=0.5)
     agent = Agent(4, 2, cfg, rng, goal_conditioned=False)
     buf = ReplayBuffer(5000, 4)
     params0 = agent.Q.online.flat.copy()
@@ -494,7 +495,7 @@ class LineWorld:
 
 class TowardsGoal:
     """pi_g walks towards g, Q(s, ., g) = (-g, g): max_a Q = |g|. Records the goals."""
-    cfg = Config()
+    cfg = AgentConfig()
 
     def __init__(self):
         self.goals = []
@@ -511,7 +512,7 @@ def test_gc_evaluate_is_the_mean_discounted_time_to_the_goal():
     """By hand, with delta = 1: walking towards g from 0, g is reached after
     T = max(1, ceil(|g| - 1)) steps, counted as gamma^T if T <= 8 (the time limit) for
     g > 0 and T <= 5 (the terminal state, itself still a hit) for g < 0, else 0."""
-    agent, gamma = TowardsGoal(), Config().gamma
+    agent, gamma = TowardsGoal(), AgentConfig().gamma
     true, estimate = gcplan.gc_evaluate(LineWorld(), agent, np.ones(1, np.float32),
                                         np.random.default_rng(2), episodes=200)
     g = np.array(agent.goals, np.float32)
@@ -556,11 +557,11 @@ def test_choose_goal_strategies():
     delta = np.ones(3, np.float32)
     stored = lambda g: bool(np.any(np.all(s == g, axis=1)))
     for goals, share in (("local", 0.0), ("frontier", 1.0), ("mixed", 0.3)):
-        cfg = Config(goals=goals, frontier_p=0.3)
+        cfg = AgentConfig(goals=goals, frontier_p=0.3)
         hits = [stored(gcplan.choose_goal(s[0], buf, delta, rng, cfg)) for _ in range(400)]
         assert abs(np.mean(hits) - share) < 0.07, (goals, np.mean(hits))
     # an empty buffer has no frontier yet: the local goal stands in
-    cfg = Config(goals="frontier")
+    cfg = AgentConfig(goals="frontier")
     g = gcplan.choose_goal(s[0], ReplayBuffer(10, 3), delta, rng, cfg)
     assert g.shape == (3,) and not stored(g)
 
@@ -573,7 +574,7 @@ def test_goal_chaining_continues_only_from_reached_goals(chain):
     limit = 30
     env = gym.make("CartPole-v1", max_episode_steps=limit)
     rng = np.random.default_rng(3)
-    agent = Agent(4, 2, Config(hidden=(8,), batch_size=4, goal_chain=chain), rng)
+    agent = Agent(4, 2, AgentConfig(hidden=(8,), batch_size=4, goal_chain=chain), rng)
     delta = np.array([0.3, 0.3, 0.05, 0.3], np.float32)  # many goals reached, not all
     buf = ReplayBuffer(5000, 4)
     start, elapsed, ends = None, 0, []
@@ -610,12 +611,19 @@ def test_update_refuses_a_diverged_loss_and_leaves_the_networks_alone():
 
 
 @pytest.mark.parametrize("field, value", [
-    ("goals", "fronteir"), ("gamma", 1.0), ("gamma", 0.0), ("plan_max_segment", 0),
-    ("plan_solver", "exact"), ("her_k", 0), ("random_goal_p", 1.5), ("epsilon", -0.1),
-    ("batch_size", 0), ("plan_spread", -1), ("lr", 0.0)])
+    ("goals", "fronteir"), ("gamma", 1.0), ("gamma", 0.0), ("her_k", 0),
+    ("random_goal_p", 1.5), ("epsilon", -0.1), ("batch_size", 0), ("lr", 0.0)])
 def test_config_refuses_values_that_would_silently_mean_something_else(field, value):
     with pytest.raises(ValueError, match=field.split("_")[0]):
-        Config(**{field: value})
+        AgentConfig(**{field: value})
+
+
+@pytest.mark.parametrize("field, value", [("max_segment", 0), ("max_segment", 2.5),
+                                          ("solver", "exact")])
+def test_plan_config_refuses_values_that_would_silently_mean_something_else(field, value):
+    from planner import PlanConfig
+    with pytest.raises(ValueError, match=field):
+        PlanConfig(**{field: value})
 
 
 def test_distance_calibration_of_a_perfect_and_a_constant_distance():
@@ -623,7 +631,7 @@ def test_distance_calibration_of_a_perfect_and_a_constant_distance():
     rank correlation 1 and no false-short pair; one that predicts V = gamma everywhere
     calls every far pair short."""
     gamma = 0.99
-    agent = Agent(1, 2, Config(hidden=(4,), gamma=gamma), np.random.default_rng(0))
+    agent = Agent(1, 2, AgentConfig(hidden=(4,), gamma=gamma), np.random.default_rng(0))
     buf = ReplayBuffer(400, 1)
     s = np.arange(401, dtype=np.float32)[:, None]
     buf.add(s[:-1], np.zeros(400, int), np.ones(400), np.zeros(400), s[1:], s[1:], np.zeros(400, bool))
@@ -636,3 +644,44 @@ def test_distance_calibration_of_a_perfect_and_a_constant_distance():
     constant = gcplan.distance_calibration(agent, buf, np.random.default_rng(1), pairs_per_k=20)
     assert constant["calib_false_short"] == 1.0 and constant["calib_d_k160"] == pytest.approx(1.0)
     assert constant["calib_rank"] == 0.0
+
+
+# ---- goal selection from the buffer (Sec. 5, beyond the paper) -------------------------------
+
+def test_knn_density_by_hand():
+    """1-D reference {0, 1, 3}, query 0.5, k = 2: r_2 = 0.5, c_1 = 2 (the interval
+    [-1, 1]), so p = 2 / (3 * 2 * 0.5) = 2/3; with scale 2, r_2 = 0.25 and p = 4/3."""
+    ref = np.array([[0.0], [1.0], [3.0]])
+    np.testing.assert_allclose(knn_density([[0.5]], ref, 2, 1.0), [2 / 3])
+    np.testing.assert_allclose(knn_density([[0.5]], ref, 2, 2.0), [4 / 3])
+    np.testing.assert_allclose(knn_density([[3.0]], ref, 1, 1.0), [np.inf])
+    with pytest.raises(ValueError, match="k"):
+        knn_density([[0.5]], ref, 4, 1.0)
+
+
+def test_knn_density_recovers_known_densities():
+    """On 20,000 samples the estimate (k = 400) matches the density that drew them: the
+    uniform density 1/4 on [0, 2]^2 away from its edges, and the standard 2-D normal (its
+    relative error is about 1/sqrt(k) = 5% per point)."""
+    rng = np.random.default_rng(0)
+    uniform = knn_density(rng.uniform(0.5, 1.5, (50, 2)), rng.uniform(0, 2, (20_000, 2)), 400, 1.0)
+    np.testing.assert_allclose(uniform, 0.25, rtol=0.25)
+    assert abs(np.mean(uniform) - 0.25) < 0.02
+    x = rng.uniform(-1, 1, (50, 2))  # within one standard deviation per component
+    normal = knn_density(x, rng.standard_normal((20_000, 2)), 400, 1.0)
+    truth = np.exp(-0.5 * np.sum(x**2, 1)) / (2 * np.pi)
+    np.testing.assert_allclose(normal, truth, rtol=0.25)
+
+
+@settings(deadline=None, max_examples=40)
+@given(seed=st.integers(0, 2**32 - 1), d=st.integers(1, 4), k=st.integers(1, 5),
+       scale=st.floats(0.01, 100))
+def test_knn_density_is_invariant_to_rescaling_by_the_scale(seed, d, k, scale):
+    """Measured in units of `scale`, moving every state by scale * x gives the same
+    estimate as the unscaled states in unit scale; the densest point is where the
+    reference points are."""
+    rng = np.random.default_rng(seed)
+    ref, pts = rng.standard_normal((40, d)), rng.standard_normal((7, d))
+    per_component = scale * np.linspace(1, 2, d)
+    np.testing.assert_allclose(knn_density(pts * per_component, ref * per_component, k, per_component),
+                               knn_density(pts, ref, k, 1.0), rtol=1e-6)

@@ -19,7 +19,7 @@ from hypothesis import given, settings, strategies as st
 
 import mlp
 import run
-from gcplan import Agent, Config
+from gcplan import Agent, AgentConfig
 from mlp import MLP
 from planner import Planner, plan_episode
 from replay import ReplayBuffer
@@ -55,7 +55,7 @@ def run_copy(quick_run, tmp_path):
 
 
 def _agent_file(path, hidden=(8,)):
-    agent = Agent(4, 2, Config(hidden=hidden), np.random.default_rng(0))
+    agent = Agent(4, 2, AgentConfig(hidden=hidden), np.random.default_rng(0))
     agent.save(path, waypoints=np.zeros((3, 4), np.float32), reward_range=(1.0, 1.0))
     return agent
 
@@ -203,7 +203,7 @@ def test_mlp_load_of_a_file_that_is_no_saved_network(tmp_path, case, arrays, exp
 
 
 def _agent_items(hidden=(8,)):
-    agent = Agent(4, 2, Config(hidden=hidden), np.random.default_rng(0))
+    agent = Agent(4, 2, AgentConfig(hidden=hidden), np.random.default_rng(0))
     return {"Q": agent.Q.online, "Q_target": agent.Q.target, "R": agent.R.online,
             "R_target": agent.R.target}, asdict(agent.cfg)
 
@@ -231,9 +231,9 @@ def test_agent_load_of_a_mismatched_file(tmp_path, case):
     path = tmp_path / "agent.npz"
     mlp.save(path, **items)
     message = _load_error(path)
-    expected = {"no config": "no readable Config", "config not JSON": "no readable Config",
+    expected = {"no config": "no readable AgentConfig", "config not JSON": "no readable AgentConfig",
                 "newer field": "plan_horizon are unknown", "no R_target": "expected",
-                "no Q": "expected", "other hidden": "Config.hidden (16,)",
+                "no Q": "expected", "other hidden": "AgentConfig.hidden (16,)",
                 "Q_target of other sizes": "network Q_target has sizes (8, 9, 2)",
                 "one-input Q": "positive integer"}[case]
     assert expected in message
@@ -241,9 +241,9 @@ def test_agent_load_of_a_mismatched_file(tmp_path, case):
 
 def test_agent_load_round_trip_is_exact(tmp_path):
     agent = _agent_file(tmp_path / "a.npz")
-    loaded, arrays = Agent.load(tmp_path / "a.npz", plan_bounds=True)
-    assert loaded.cfg == Config(hidden=(8,), plan_bounds=True) and set(arrays) == {"waypoints",
-                                                                                 "reward_range"}
+    loaded, arrays = Agent.load(tmp_path / "a.npz", clipped=False)
+    assert loaded.cfg == AgentConfig(hidden=(8,), clipped=False) and set(arrays) == {"waypoints",
+                                                                              "reward_range"}
     for name, net in agent._networks().items():
         np.testing.assert_array_equal(loaded._networks()[name].flat, net.flat)
 
@@ -283,10 +283,10 @@ def test_replan_replans_the_saved_agents_with_the_numbers_of_a_direct_planner(ru
         (p, v) for p in paths for v in run.PLANNERS)
     env = gym.make("CartPole-v1")
     for path in paths:
-        for variant in ("paper", run.Settings.planner):
+        for variant in ("paper", run.Experiment.planner):
             agent, arrays = Agent.load(path)
-            agent.cfg = run.planner_config(agent.cfg, variant)
-            planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]))
+            planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]),
+                              run.PLANNERS[variant])
             runs = np.array([plan_episode(env, planner, 10_000 + i) for i in range(2)])
             row = next(r for r in rows if r["path"] == path and r["variant"] == variant)
             assert float(row["return"]) == runs[:, 0].mean()
@@ -310,7 +310,7 @@ def test_replan_lists_a_damaged_seed_and_replans_the_others(run_copy, damage):
         agent.R.online.flat[:] = np.nan
         agent.save(bad, **arrays)
     else:  # an agent for 3-dimensional states
-        agent = Agent(3, 2, Config(hidden=(8,)), np.random.default_rng(0))
+        agent = Agent(3, 2, AgentConfig(hidden=(8,)), np.random.default_rng(0))
         agent.save(bad, waypoints=np.zeros((5, 3)), reward_range=(1.0, 1.0))
     proc = _run("replan", str(run_copy), "--episodes", "1", "--jobs", "1")
     _one_line_error(proc, "seed1_planner.npz")

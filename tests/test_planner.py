@@ -588,34 +588,33 @@ def test_trusted_edges(RV, data):
     assert np.all(v <= base + 1e-9)
 
 
-@pytest.mark.parametrize("overrides", [
-    {}, dict(plan_bounds=True), dict(plan_bounds=True, plan_max_segment=3),
-    dict(plan_bounds=True, plan_max_segment=3, plan_solver="policy"), dict(clipped=False),
-    dict(plan_pessimistic=True), dict(plan_pessimistic=True, plan_bounds=True, plan_max_segment=3)])
-def test_planner_shares_one_preplan_between_variants(overrides):
-    """Planner(cfg=variant, preplanned=pair_values(W, W)) plans exactly as the variant
+@pytest.mark.parametrize("clipped, plan", [
+    (True, {}), (True, dict(bounds=True)), (True, dict(bounds=True, max_segment=3)),
+    (True, dict(bounds=True, max_segment=3, solver="policy")), (False, {}),
+    (True, dict(pessimistic=True)), (True, dict(pessimistic=True, bounds=True, max_segment=3))])
+def test_planner_shares_one_preplan_between_variants(clipped, plan):
+    """Planner(plan=variant, preplanned=pair_values(W, W)) plans exactly as the variant
     computing its own pair values, and leaves the shared pre-plan unchanged; with the
     bounds no planned value exceeds r_hi / (1 - gamma)."""
-    from dataclasses import replace
-    from gcplan import Agent, Config
+    from gcplan import Agent, AgentConfig
 
     rng = np.random.default_rng(0)
-    agent = Agent(3, 2, Config(hidden=(16, 16)), rng)
+    agent = Agent(3, 2, AgentConfig(hidden=(16, 16), clipped=clipped), rng)
     W = rng.standard_normal((30, 3)).astype(np.float32)
-    cfg = replace(agent.cfg, **overrides)
-    shared = planner.pair_values(agent, W, W)
+    plan = planner.PlanConfig(**plan)
+    shared = planner.pair_values(agent, W, W, targets=clipped)
     before = {k: x.copy() for k, x in shared.items()}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        own = planner.Planner(agent, W, (0.0, 1.0), cfg=cfg)
-        reused = planner.Planner(agent, W, (0.0, 1.0), cfg=cfg, preplanned=shared)
+        own = planner.Planner(agent, W, (0.0, 1.0), plan)
+        reused = planner.Planner(agent, W, (0.0, 1.0), plan, preplanned=shared)
     np.testing.assert_array_equal(reused.v, own.v)
     for k in shared:
         np.testing.assert_array_equal(shared[k], before[k])
     s = rng.standard_normal(3).astype(np.float32)
     assert reused.act(s) == own.act(s) and reused.value(s) == own.value(s)
-    if cfg.plan_bounds:
-        assert np.all(own.v <= 1.0 / (1.0 - cfg.gamma) + 1e-6)
+    if plan.bounds:
+        assert np.all(own.v <= 1.0 / (1.0 - agent.cfg.gamma) + 1e-6)
 
 
 @settings(max_examples=100, **SETTINGS)
@@ -681,10 +680,10 @@ def spread_agent(seed=0):
     """A small agent, built deterministically, whose V = max_a Q spreads across the cut-off
     gamma^20 (rows with no trusted pair, rows with exactly one) and whose target networks
     differ from the online ones. Layers 64 wide: BLAS rounds one row (gemv) otherwise."""
-    from gcplan import Agent, Config
+    from gcplan import Agent, AgentConfig
 
     rng = np.random.default_rng(seed)
-    agent = Agent(4, 2, Config(hidden=(64, 64)), rng)
+    agent = Agent(4, 2, AgentConfig(hidden=(64, 64)), rng)
     for net in (agent.Q.target, agent.R.target):
         net.flat += rng.normal(0, 0.05, net.flat.shape).astype(np.float32)
     for net in (agent.Q.online, agent.Q.target):
@@ -718,16 +717,15 @@ def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs():
     pre-plans the same v and, on every state of an episode, picks the same action and
     estimates the same value, bit for bit, as with every network on every pair."""
     import gymnasium as gym
-    from run import PLANNERS, planner_config
+    from run import PLANNERS
 
     agent, W = spread_agent()
     env = gym.make("CartPole-v1")
     for name in PLANNERS:
-        cfg = planner_config(agent.cfg, name)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            fast = planner.Planner(agent, W, (1.0, 1.0), cfg=cfg)
-            ref = planner.Planner(agent, W, (1.0, 1.0), cfg=cfg, all_pairs=True)
+            fast = planner.Planner(agent, W, (1.0, 1.0), PLANNERS[name])
+            ref = planner.Planner(agent, W, (1.0, 1.0), PLANNERS[name], all_pairs=True)
         np.testing.assert_array_equal(fast.v, ref.v)
         assert fast.info == ref.info
         s, done, steps = env.reset(seed=3)[0], False, 0
@@ -794,13 +792,13 @@ def test_pessimistic_policy_iteration_needs_few_backups():
 # ---- bad input: a clear error, not a traceback or a silent wrong answer ------------------
 
 def test_planner_refuses_bad_waypoints_states_and_agents():
-    from gcplan import Agent, Config
+    from gcplan import Agent, AgentConfig
 
     agent, W = spread_agent()
     for bad in (W[:0], W[:, :3], W[0], np.where(np.eye(50, 4) > 0, np.nan, W)):
         with pytest.raises(ValueError, match="waypoints"):
             planner.Planner(agent, bad)
-    dqn = Agent(4, 2, Config(hidden=(8,)), np.random.default_rng(0), goal_conditioned=False)
+    dqn = Agent(4, 2, AgentConfig(hidden=(8,)), np.random.default_rng(0), goal_conditioned=False)
     with pytest.raises(ValueError, match="goal-conditioned"):
         planner.Planner(dqn, W)
     with warnings.catch_warnings():
@@ -809,6 +807,11 @@ def test_planner_refuses_bad_waypoints_states_and_agents():
     for bad in ([np.nan, 0, 0, 0], [0.0, 0.0, 0.0], np.zeros((2, 4))):
         with pytest.raises(ValueError, match="state"):
             p.act(np.array(bad, np.float32))
+    with pytest.raises(ValueError, match="reward range"):
+        planner.Planner(agent, W, plan=planner.PlanConfig(bounds=True))
+    unclipped = Agent(4, 2, AgentConfig(hidden=(8,), clipped=False), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="target networks"):
+        planner.Planner(unclipped, W, plan=planner.PlanConfig(pessimistic=True))
 
 
 @pytest.mark.parametrize("pessimistic", [False, True])

@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gcplan import reached
-from replay import (ReplayBuffer, farthest_points, her_goals, knn_density, random_goals, store_episode,
+from replay import (ReplayBuffer, farthest_points, her_goals, random_goals, store_episode,
                     trajectory_pairs)
 
 
@@ -295,47 +295,6 @@ def test_store_episode_appends_and_reaches_real_goal():
         n_keep_last += kept[-1]
         assert not buf.terminated[last].any()
     assert 0 < n_keep_last < 20
-
-
-# ---- goal selection from the buffer (Sec. 5, beyond the paper) -------------------------------
-
-def test_knn_density_by_hand():
-    """1-D reference {0, 1, 3}, query 0.5, k = 2: r_2 = 0.5, c_1 = 2 (the interval
-    [-1, 1]), so p = 2 / (3 * 2 * 0.5) = 2/3; with scale 2, r_2 = 0.25 and p = 4/3."""
-    ref = np.array([[0.0], [1.0], [3.0]])
-    np.testing.assert_allclose(knn_density([[0.5]], ref, 2, 1.0), [2 / 3])
-    np.testing.assert_allclose(knn_density([[0.5]], ref, 2, 2.0), [4 / 3])
-    np.testing.assert_allclose(knn_density([[3.0]], ref, 1, 1.0), [np.inf])
-    with pytest.raises(ValueError, match="k"):
-        knn_density([[0.5]], ref, 4, 1.0)
-
-
-def test_knn_density_recovers_known_densities():
-    """On 20,000 samples the estimate (k = 400) matches the density that drew them: the
-    uniform density 1/4 on [0, 2]^2 away from its edges, and the standard 2-D normal (its
-    relative error is about 1/sqrt(k) = 5% per point)."""
-    rng = np.random.default_rng(0)
-    uniform = knn_density(rng.uniform(0.5, 1.5, (50, 2)), rng.uniform(0, 2, (20_000, 2)), 400, 1.0)
-    np.testing.assert_allclose(uniform, 0.25, rtol=0.25)
-    assert abs(np.mean(uniform) - 0.25) < 0.02
-    x = rng.uniform(-1, 1, (50, 2))  # within one standard deviation per component
-    normal = knn_density(x, rng.standard_normal((20_000, 2)), 400, 1.0)
-    truth = np.exp(-0.5 * np.sum(x**2, 1)) / (2 * np.pi)
-    np.testing.assert_allclose(normal, truth, rtol=0.25)
-
-
-@settings(deadline=None, max_examples=40)
-@given(seed=st.integers(0, 2**32 - 1), d=st.integers(1, 4), k=st.integers(1, 5),
-       scale=st.floats(0.01, 100))
-def test_knn_density_is_invariant_to_rescaling_by_the_scale(seed, d, k, scale):
-    """Measured in units of `scale`, moving every state by scale * x gives the same
-    estimate as the unscaled states in unit scale; the densest point is where the
-    reference points are."""
-    rng = np.random.default_rng(seed)
-    ref, pts = rng.standard_normal((40, d)), rng.standard_normal((7, d))
-    per_component = scale * np.linspace(1, 2, d)
-    np.testing.assert_allclose(knn_density(pts * per_component, ref * per_component, k, per_component),
-                               knn_density(pts, ref, k, 1.0), rtol=1e-6)
 
 
 @settings(deadline=None, max_examples=40)

@@ -99,7 +99,7 @@ def test_ablation_evaluates_every_planner_on_the_same_agent_and_episodes(quick_r
                 assert (seed, f"planner:{variant}", step, metric) in value
         # `planner` is the default variant: the same waypoints and episode seeds give the
         # same numbers.
-        default = f"planner:{run.Settings.planner}"
+        default = f"planner:{run.Experiment.planner}"
         for metric in ("external_return", "ext_value_true", "ext_value_est"):
             assert value[(seed, default, step, metric)] == value[(seed, "planner", step, metric)]
         # CartPole's rewards are all 1, so with bounds no plan is worth more than 1/(1-gamma).
@@ -118,7 +118,7 @@ def test_saved_agent_plans_again_without_retraining(quick_run):
 
 
 def test_run_seed_is_deterministic(tmp_path):
-    s = replace(run.Settings(), **{**quick_settings(), "steps": 200, "eval_every": 100})
+    s = replace(run.Experiment(), **{**quick_settings(), "steps": 200, "eval_every": 100})
     spec = {"settings": asdict(s), "seed": 3, "out": str(tmp_path)}
     measured = lambda rows: [r for r in rows if r["metric"] != "plan_seconds"]  # wall time
     first, second = measured(run.run_seed(spec)), measured(run.run_seed(spec))
@@ -340,7 +340,7 @@ def test_a_failed_job_fails_alone_with_its_traceback_logged(tmp_path, monkeypatc
         return train(method, s, seed, delta, out)
     monkeypatch.setattr(run, "train_method", poisoned)
     monkeypatch.setattr(run, "make_executor", lambda jobs, scheduler, threads: ThreadPoolExecutor(2))
-    s = replace(run.Settings(), **{**quick_settings(), "seeds": (0, 1), "steps": 300})
+    s = replace(run.Experiment(), **{**quick_settings(), "seeds": (0, 1), "steps": 300})
     assert run.run_experiment(s, str(tmp_path)) == 1
     with open(tmp_path / "metrics.csv", newline="") as f:
         measured = {(int(r["seed"]), r["method"]) for r in csv.DictReader(f)}
