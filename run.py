@@ -1117,62 +1117,70 @@ def bench_training(quick, agent_path=None):
     return out
 
 
-def bench_torch_update(quick):
-    """Updates/s of the same update (Agent.update: Q and R with their targets, clipped
-    Double-DQN targets, R on-policy only) written in PyTorch with one fused Adam over Q and
-    R and flush-to-zero, 1 thread: the reference the NumPy update is measured against.
-    None when torch is not installed (optional, not in requirements.txt)."""
-    try:
-        import torch  # optional: only this reference needs it, and importing it takes ~1 s
-    except ImportError:
-        return None
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
-    torch.manual_seed(0)
-    env, agent, buffer, delta, rng = _bench_agent(quick)
-    _train_steps(env, agent, buffer, delta, rng, 300 if quick else 3000)
+def torch_reference(agent):
+    """Agent.update written in PyTorch, as the benchmark's reference: the same networks
+    (from the agent's current weights), clipped Double-DQN targets, R on-policy only, one
+    fused Adam over Q and R, the Polyak update as one foreach call. Returns (update(batch),
+    the online and the target parameters as lists of tensors, W shaped (out, in)).
+    Needs torch (optional, not in requirements.txt)."""
+    import torch  # optional: only this reference needs it (and it takes ~1 s to import)
     cfg, B = agent.cfg, agent.cfg.batch_size
 
-    def net():
-        sizes, layers = (8, *cfg.hidden, 2), []
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-            layers += [torch.nn.Linear(fan_in, fan_out), torch.nn.ReLU()]
+    def net(mlp_net):
+        layers = []
+        for W, b in zip(mlp_net.params[0::2], mlp_net.params[1::2]):
+            layer = torch.nn.Linear(*W.shape)
+            with torch.no_grad():
+                layer.weight.copy_(torch.from_numpy(W.T.copy()))
+                layer.bias.copy_(torch.from_numpy(b.copy()))
+            layers += [layer, torch.nn.ReLU()]
         return torch.nn.Sequential(*layers[:-1])
-    Q, R = net(), net()
-    Qt, Rt = net().requires_grad_(False), net().requires_grad_(False)
-    Qt.load_state_dict(Q.state_dict()), Rt.load_state_dict(R.state_dict())
+    Q, R, Q_target, R_target = (net(n) for n in (agent.Q.online, agent.R.online,
+                                                 agent.Q.target, agent.R.target))
     online = list(Q.parameters()) + list(R.parameters())
-    target = list(Qt.parameters()) + list(Rt.parameters())
+    target = [p.requires_grad_(False) for p in (*Q_target.parameters(), *R_target.parameters())]
     opt = torch.optim.Adam(online, lr=cfg.lr, fused=True)
     rows = torch.arange(B)
 
-    def update(b):
+    def update(batch):
+        b = {k: torch.from_numpy(np.ascontiguousarray(batch[k])) for k in ("s", "g", "s2", "r", "r_g")}
+        a = torch.from_numpy(batch["a"].astype(np.int64))
+        done = torch.from_numpy((batch["terminated"] | (batch["r_g"] == 1)).astype(np.float32))
         x, x2 = torch.cat([b["s"], b["g"]], 1), torch.cat([b["s2"], b["g"]], 1)
         q_both, r_both = Q(torch.cat([x, x2])), R(torch.cat([x, x2]))
         with torch.no_grad():
-            q_next, r_next = q_both[B:], r_both[B:]
-            a_next = q_next.argmax(1)
-            discount = cfg.gamma * (1 - b["done"])
-            y_q = b["r_g"] + discount * torch.minimum(q_next[rows, a_next], Qt(x2)[rows, a_next])
-            y_r = b["r"] + discount * torch.minimum(r_next[rows, a_next], Rt(x2)[rows, a_next])
-            on_policy = (b["a"] == q_both[:B].argmax(1)).float()
-        loss = (torch.mean((q_both[:B][rows, b["a"]] - y_q) ** 2)
-                + torch.mean(on_policy * (r_both[:B][rows, b["a"]] - y_r) ** 2))
+            a_next = q_both[B:].argmax(1)
+            discount = cfg.gamma * (1 - done)
+            y_q = b["r_g"] + discount * torch.minimum(q_both[B:][rows, a_next], Q_target(x2)[rows, a_next])
+            y_r = b["r"] + discount * torch.minimum(r_both[B:][rows, a_next], R_target(x2)[rows, a_next])
+            on_policy = (a == q_both[:B].argmax(1)).float()
+        loss = (torch.mean((q_both[:B][rows, a] - y_q) ** 2)
+                + torch.mean(on_policy * (r_both[:B][rows, a] - y_r) ** 2))
         opt.zero_grad(set_to_none=False)
         loss.backward()
         opt.step()
         with torch.no_grad():
             torch._foreach_lerp_(target, online, cfg.tau)  # theta' <- theta' + tau (theta - theta')
 
-    batches = []
-    for _ in range(300 if quick else 3000):
-        b = buffer.sample(B, rng)
-        batches.append({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in
-                        dict(s=b["s"], g=b["g"], s2=b["s2"], r=b["r"], r_g=b["r_g"],
-                             a=b["a"].astype(np.int64),
-                             done=(b["terminated"] | (b["r_g"] == 1)).astype(np.float32)).items()})
+    return update, online, target
+
+
+def bench_torch_update(quick):
+    """Updates/s of `torch_reference` on the bench agent's minibatches, 1 thread, with
+    flush-to-zero (as the NumPy Adam flushes subnormal moments); None without torch."""
+    try:
+        import torch  # optional, see torch_reference
+    except ImportError:
+        return None
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    env, agent, buffer, delta, rng = _bench_agent(quick)
+    steps = 300 if quick else 3000
+    _train_steps(env, agent, buffer, delta, rng, steps)
+    update = torch_reference(agent)[0]
+    batches = [buffer.sample(agent.cfg.batch_size, rng) for _ in range(steps)]
     t = _timed(lambda: [update(b) for b in batches], 2 if quick else 5)
-    return len(batches) / t[0]
+    return steps / t[0]
 
 
 def bench_parallel(quick):
