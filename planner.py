@@ -166,6 +166,7 @@ class PlanConfig:
     bounds: bool = False          # project R onto the bounds from V and the reward range
     max_segment: int = None       # k_max: trust only pairs with V >= gamma^k_max
     pessimistic: bool = False     # select and evaluate by the lowest backup of Q/Q', R/R'
+    k_nearest: int = None         # of each waypoint's trusted pairs keep the k nearest (SGM)
 
     def __post_init__(self):
         if self.solver not in ("iterate", "policy"):
@@ -173,6 +174,10 @@ class PlanConfig:
         if self.max_segment is not None and not (isinstance(self.max_segment, int)
                                                  and self.max_segment >= 1):
             raise ValueError(f"max_segment must be None or an integer >= 1, got {self.max_segment}")
+        if self.k_nearest is not None and not (isinstance(self.k_nearest, int) and self.k_nearest >= 1
+                                               and self.max_segment is not None):
+            raise ValueError(f"k_nearest must be None or an integer >= 1, with max_segment set, "
+                             f"got {self.k_nearest}")
 
 
 class Planner:
@@ -243,10 +248,18 @@ class Planner:
         return pv
 
     def trusted(self, pv):
-        """The pairs short enough to trust, V >= gamma^k_max (None: all of them)."""
+        """The pairs short enough to trust, V >= gamma^k_max (None: all of them); with
+        `k_nearest`, of each row's usable pairs (`usable_pairs`) only the k of largest V,
+        ties kept (SGM's k-nearest edges: the graph stays sparse where states crowd)."""
         if self.trust is None:
             return None
-        return pv["usable"] if "usable" in pv else pv["V"] >= self.trust
+        usable = pv["usable"] if "usable" in pv else usable_pairs(pv["V"] >= self.trust)
+        k = self.plan.k_nearest
+        if k is None or k >= usable.shape[1]:
+            return usable
+        V = np.where(usable, pv["V"], -np.inf)
+        kth = np.partition(V, -k, axis=1)[:, [-k]]  # the k-th largest V of each row
+        return usable & (V >= kth)
 
     def _next_waypoint(self, s, evaluate=False):
         """Algorithm 2's s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the trusted

@@ -110,6 +110,8 @@ PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
                                        solver="policy"),   # + Eq. 7 by policy iteration
     "bounds+cutoff+pessimistic": PlanConfig(bounds=True, max_segment=20,
                                             pessimistic=True),  # + the min selects, too
+    "bounds+cutoff+pessimistic+knn": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
+                                                k_nearest=10),  # + 10 nearest edges (SGM)
 }
 
 # ---- one seed ------------------------------------------------------------------------

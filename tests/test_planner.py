@@ -13,6 +13,8 @@ import os
 import sys
 import warnings
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
@@ -787,6 +789,40 @@ def test_pessimistic_policy_iteration_needs_few_backups():
         v_pi, pi = solve(R, V, Rt, Vt, solver="policy", **kw)
     np.testing.assert_allclose(v_pi, v_it, rtol=0, atol=1e-6)
     assert pi["iterations"] <= 30 < 300 <= it["iterations"]
+
+
+@settings(max_examples=40, **SETTINGS)
+@given(seed=st.integers(0, 2**32 - 1), k=st.integers(1, 60))
+def test_k_nearest_keeps_the_k_closest_usable_pairs_of_each_row(seed, k):
+    """k_nearest keeps, of each row's usable pairs (V >= gamma^k_max, or all of a row with
+    none), exactly those whose V is at least the row's k-th largest: the k of largest V
+    (more only on ties, all where fewer are usable); the pre-plan solves on those edges,
+    and k >= N changes nothing."""
+    agent, W = spread_agent(seed % 4)
+    base = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = planner.Planner(agent, W, (1.0, 1.0), replace(base, k_nearest=k))
+        full = planner.Planner(agent, W, (1.0, 1.0), replace(base, k_nearest=len(W)))
+        plain = planner.Planner(agent, W, (1.0, 1.0), base)
+    pv = planner.pair_values(agent, W, W, trust=agent.cfg.gamma ** 20)
+    usable, kept = pv["usable"], p.trusted(pv)
+    assert np.all(kept <= usable)
+    for row_usable, row_kept, V in zip(usable, kept, pv["V"]):
+        n = min(k, row_usable.sum())
+        assert row_kept.sum() >= n
+        if row_kept.sum() > 0 and (~row_kept & row_usable).any():
+            assert V[row_kept].min() >= V[~row_kept & row_usable].max()  # the nearest kept
+        top = np.sort(V[row_usable])[::-1][:n]
+        np.testing.assert_array_equal(np.sort(V[row_kept])[::-1][:n], top)
+        assert row_kept.sum() == (V[row_usable] >= top[-1]).sum()  # more only on ties
+    np.testing.assert_array_equal(full.v, plain.v)
+    projected = p.pairs(W, True)  # the pre-plan's pair values, R projected onto its bounds
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        v = planner.solve(projected["R"], projected["V"], projected["R_target"],
+                          projected["V_target"], edges=kept, pessimistic=True)
+    np.testing.assert_array_equal(p.v, v)
 
 
 # ---- bad input: a clear error, not a traceback or a silent wrong answer ------------------
