@@ -253,10 +253,11 @@ class Planner:
         ties kept (SGM's k-nearest edges: the graph stays sparse where states crowd)."""
         if self.trust is None:
             return None
-        usable = pv["usable"] if "usable" in pv else usable_pairs(pv["V"] >= self.trust)
+        edges = pv["usable"] if "usable" in pv else pv["V"] >= self.trust
         k = self.plan.k_nearest
-        if k is None or k >= usable.shape[1]:
-            return usable
+        if k is None or k >= edges.shape[1]:
+            return edges  # `solve` and `backups` add the rows without a trusted pair
+        usable = usable_pairs(edges)
         V = np.where(usable, pv["V"], -np.inf)
         kth = np.partition(V, -k, axis=1)[:, [-k]]  # the k-th largest V of each row
         return usable & (V >= kth)

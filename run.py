@@ -148,16 +148,17 @@ def run_seed(spec):
 
 
 def make_config(s, method):
-    """The agent's AgentConfig for `method` under the experiment s: how it trains (Algorithm 1).
+    """The AgentConfig of `method` in the experiment s: how it trains (Algorithm 1).
     `planner_paper` trains as in the paper (its goals and HER window)."""
     if method == "planner_paper":
         return AgentConfig(hidden=tuple(s.hidden))
     return AgentConfig(hidden=tuple(s.hidden), clipped=method != "planner_noclip", goals=s.goals,
-                  goal_chain=s.chain, her_k=s.her_window or None, random_goal_p=s.random_goals)
+                       goal_chain=s.chain, her_k=s.her_window or None,
+                       random_goal_p=s.random_goals)
 
 
 def plan_config(s, method):
-    """How `method`'s agent plans (Algorithm 2) under the experiment s: the variant
+    """How `method`'s agent plans (Algorithm 2) in the experiment s: the variant
     s.planner, the paper's planner for `planner_paper`; without target networks
     (`planner_noclip`) the pessimistic backup has no second member and is left out."""
     if method == "planner_paper":
@@ -1119,72 +1120,6 @@ def bench_training(quick, agent_path=None):
     return out
 
 
-def torch_reference(agent):
-    """Agent.update written in PyTorch, as the benchmark's reference: the same networks
-    (from the agent's current weights), clipped Double-DQN targets, R on-policy only, one
-    fused Adam over Q and R, the Polyak update as one foreach call. Returns (update(batch),
-    the online and the target parameters as lists of tensors, W shaped (out, in)).
-    Needs torch (optional, not in requirements.txt)."""
-    import torch  # optional: only this reference needs it (and it takes ~1 s to import)
-    cfg, B = agent.cfg, agent.cfg.batch_size
-
-    def net(mlp_net):
-        layers = []
-        for W, b in zip(mlp_net.params[0::2], mlp_net.params[1::2]):
-            layer = torch.nn.Linear(*W.shape)
-            with torch.no_grad():
-                layer.weight.copy_(torch.from_numpy(W.T.copy()))
-                layer.bias.copy_(torch.from_numpy(b.copy()))
-            layers += [layer, torch.nn.ReLU()]
-        return torch.nn.Sequential(*layers[:-1])
-    Q, R, Q_target, R_target = (net(n) for n in (agent.Q.online, agent.R.online,
-                                                 agent.Q.target, agent.R.target))
-    online = list(Q.parameters()) + list(R.parameters())
-    target = [p.requires_grad_(False) for p in (*Q_target.parameters(), *R_target.parameters())]
-    opt = torch.optim.Adam(online, lr=cfg.lr, fused=True)
-    rows = torch.arange(B)
-
-    def update(batch):
-        b = {k: torch.from_numpy(np.ascontiguousarray(batch[k])) for k in ("s", "g", "s2", "r", "r_g")}
-        a = torch.from_numpy(batch["a"].astype(np.int64))
-        done = torch.from_numpy((batch["terminated"] | (batch["r_g"] == 1)).astype(np.float32))
-        x, x2 = torch.cat([b["s"], b["g"]], 1), torch.cat([b["s2"], b["g"]], 1)
-        q_both, r_both = Q(torch.cat([x, x2])), R(torch.cat([x, x2]))
-        with torch.no_grad():
-            a_next = q_both[B:].argmax(1)
-            discount = cfg.gamma * (1 - done)
-            y_q = b["r_g"] + discount * torch.minimum(q_both[B:][rows, a_next], Q_target(x2)[rows, a_next])
-            y_r = b["r"] + discount * torch.minimum(r_both[B:][rows, a_next], R_target(x2)[rows, a_next])
-            on_policy = (a == q_both[:B].argmax(1)).float()
-        loss = (torch.mean((q_both[:B][rows, a] - y_q) ** 2)
-                + torch.mean(on_policy * (r_both[:B][rows, a] - y_r) ** 2))
-        opt.zero_grad(set_to_none=False)
-        loss.backward()
-        opt.step()
-        with torch.no_grad():
-            torch._foreach_lerp_(target, online, cfg.tau)  # theta' <- theta' + tau (theta - theta')
-
-    return update, online, target
-
-
-def bench_torch_update(quick):
-    """Updates/s of `torch_reference` on the bench agent's minibatches, 1 thread, with
-    flush-to-zero (as the NumPy Adam flushes subnormal moments); None without torch."""
-    try:
-        import torch  # optional, see torch_reference
-    except ImportError:
-        return None
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
-    env, agent, buffer, delta, rng = _bench_agent(quick)
-    steps = 300 if quick else 3000
-    _train_steps(env, agent, buffer, delta, rng, steps)
-    update = torch_reference(agent)[0]
-    batches = [buffer.sample(agent.cfg.batch_size, rng) for _ in range(steps)]
-    t = _timed(lambda: [update(b) for b in batches], 2 if quick else 5)
-    return steps / t[0]
-
-
 def bench_parallel(quick):
     """Steps/s of one training process, for the seeds-in-parallel measurement."""
     env, agent, buffer, delta, rng = _bench_agent(quick)
@@ -1271,7 +1206,6 @@ def bench(quick, out_path="bench.json"):
             agent_path = os.path.join(tmp, "agent.npz")
             r = _in_process(bench_training, quick, agent_path)[0]
             r.update(_in_process(bench_planning, quick, agent_path, threads=cores)[0])
-        r["torch_updates_per_s"] = _in_process(bench_torch_update, quick)[0]
         one = _in_process(bench_parallel, quick)[0]
         both = _in_process(bench_parallel, quick, processes=2)
         return {**r, "parallel_steps_per_s_1": one, "parallel_steps_per_s_2": sum(both),
@@ -1285,11 +1219,6 @@ def bench(quick, out_path="bench.json"):
              f"[{r['updates_per_s_min']:.0f}, {r['updates_per_s_max']:.0f}]"),
             ("training loop of Algorithm 1, 1 thread", f"{r['steps_per_s']:.0f} steps/s",
              f"{r['steps_per_s'] / r['updates_per_s']:.0%} of update rate"),
-            ("the same update in PyTorch (fused Adam, flush-to-zero), 1 thread",
-             "not installed" if r["torch_updates_per_s"] is None
-             else f"{r['torch_updates_per_s']:.0f} updates/s",
-             "" if r["torch_updates_per_s"] is None
-             else f"NumPy {r['updates_per_s'] / r['torch_updates_per_s']:.2f}x PyTorch"),
             (f"sgemm 4096x400 @ 400x300, {cores} threads", f"{r['sgemm_gflops']:.0f} GFLOP/s", ""),
             ("sgemm 4096x400 @ 400x300, 1 thread", f"{r['sgemm_gflops_1thread_rows4096']:.0f} GFLOP/s",
              f"32x400 @ 400x300 (the update's): {r['sgemm_gflops_1thread_rows32']:.0f} GFLOP/s")]

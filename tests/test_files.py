@@ -20,7 +20,7 @@ from hypothesis import given, settings, strategies as st
 import mlp
 import run
 from gcplan import Agent, AgentConfig
-from mlp import MLP, Adam
+from mlp import MLP
 from planner import Planner, plan_episode
 from replay import ReplayBuffer
 
@@ -488,7 +488,7 @@ def test_bench_quick_measures_consistently(tmp_path):
     keys = ["updates_per_s", "steps_per_s", "sgemm_gflops", "sgemm_gflops_1thread_rows32",
             "sgemm_gflops_1thread_rows4096", "dp_ms_per_iter_N200", "dp_iters_N200",
             "dp_paper_ms_per_iter_N200", "act_ms_N200", "act_ms_default_N200",
-            "parallel_speedup", "blas", "cpu_stolen", "torch_updates_per_s"]
+            "parallel_speedup", "blas", "cpu_stolen"]
     for n in (100, 200):
         keys += [f"preplan_s_N{n}", f"preplan_gflops_N{n}", f"preplan_peak_mb_N{n}"]
     assert set(keys) <= set(r)
@@ -503,34 +503,6 @@ def test_bench_quick_measures_consistently(tmp_path):
                                                   / r["parallel_steps_per_s_1"])
     assert r["dp_iters_N200"] >= 1 and r["dp_paper_iters_N200"] >= 1
     assert r["cpu_stolen"] is None or 0 <= r["cpu_stolen"] <= 1
-    try:
-        import torch  # noqa: F401  (optional: the PyTorch reference)
-        assert r["torch_updates_per_s"] > 0
-    except ImportError:
-        assert r["torch_updates_per_s"] is None
-
-
-def test_the_pytorch_reference_takes_the_same_update_steps():
-    """The benchmark's reference computes what Agent.update computes: from the same
-    weights and minibatches, after 20 updates every online and target parameter agrees
-    to float32 rounding (a wrong target, loss or Polyak rate would be off by far more)."""
-    pytest.importorskip("torch")
-    env, agent, buffer, delta, rng = run._bench_agent(quick=True)
-    run._train_steps(env, agent, buffer, delta, rng, 300)
-    agent.opt = Adam([agent.params], lr=agent.cfg.lr)  # fresh moments, as the reference's
-    update, online, target = run.torch_reference(agent)
-    start = agent.params.copy()
-    for _ in range(20):
-        batch = buffer.sample(agent.cfg.batch_size, rng)
-        agent.update(batch)
-        update(batch)
-    numpy_nets = [agent.Q.online, agent.R.online], [agent.Q.target, agent.R.target]
-    for torch_params, nets in zip((online, target), numpy_nets):
-        ours = [p for net in nets for p in net.params]
-        for p, q in zip(torch_params, ours):
-            theirs = p.detach().numpy()
-            np.testing.assert_allclose(theirs.T if theirs.ndim == 2 else theirs, q, atol=2e-6)
-    assert np.abs(agent.params - start).max() > 1e-3  # the 20 steps moved the weights
 
 
 def test_steal_is_the_share_of_steal_jiffies_while_the_function_ran(tmp_path):
