@@ -58,6 +58,9 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
     solver="iterate": the paper's iteration of the update rule from v = 0 until no entry
       changes by more than `tol`, at most `max_iters` times (`paper_iteration`). Eq. 3 is
       a contraction (factor max V < 1) and converges; Eq. 7 need not, and may cycle.
+      With `edges` or `pessimistic`, the contractions (Eq. 3, the pessimistic backup)
+      sweep only the pairs that a later sweep can still select (`_selectable`), with
+      the same iterates.
     solver="policy": exact policy iteration: evaluate a selection j* by a linear solve,
       re-select, until the selection repeats (a few dozen solves where the iteration
       takes thousands of sweeps). Eq. 3 and the pessimistic backup: their fixed point,
@@ -377,16 +380,87 @@ def _backup(backup, v, best):
 
 def _value_iteration(select, evaluate, tol, max_iters, v=None):
     """v <- backup of `evaluate` at j* = the argmax of `select`'s (Eq. 3 / Eq. 7), from v
-    (default 0)."""
+    (default 0). Where one backup both selects and evaluates (Eq. 3, the pessimistic
+    one), a contraction, the sweeps skip the pairs that can no longer be selected
+    (`_selectable`): the same iterates, one value per row being the best score."""
     v = np.zeros(len(select[0])) if v is None else v  # float64: float32 cannot resolve tol
-    change = np.inf
+    c = _contraction(select) if evaluate is select else None
+    pairs, pruned_at, direction, change = None, np.inf, 0, np.inf
     for it in range(1, max_iters + 1):
-        v_new = plan_step(select, evaluate, v)[1]
+        v_new = plan_step(select, evaluate, v)[1] if pairs is None else _best_scores(pairs, v)
+        if it == 1:  # T is monotone: if T v >= v once, the iterates rise ever after
+            direction = 1 if np.all(v_new >= v) else -1 if np.all(v_new <= v) else 0
         change = float(np.max(np.abs(v_new - v)))
         v = v_new
         if change <= tol:
             return v, {"iterations": it, "converged": True, "change": change}
+        if c is not None and change <= pruned_at / 2:  # each prune halves the distance bound
+            pairs, pruned_at = _selectable(select, pairs, v, c / (1 - c) * change, direction), change
     return v, {"iterations": max_iters, "converged": False, "change": change}
+
+
+def _contraction(select):
+    """The contraction factor c = max V_hi over the selectable pairs (R_b > -inf) of a
+    backup that selects and evaluates: |T u - T w| <= c |u - w| in the sup norm."""
+    c = float(np.max(select[2][select[0] > -np.inf]))
+    return c if c < 1 else None
+
+
+def _scores(backup, v, cols=None):
+    """R_b + V_b x for the backup (R_b, V_lo, V_hi) and x = v[cols] (None: v along the
+    columns), V_b = V_lo where x >= 0 and V_hi elsewhere, computed as `_select` does
+    (bit for bit)."""
+    R, lo, hi = backup
+    x = v[None, :] if cols is None else v[cols]
+    if lo is hi or np.min(v) >= 0:
+        V = lo
+    else:
+        V = hi if np.max(v) < 0 else np.where(x >= 0, lo, hi)
+    s = V * x
+    s += R
+    return s
+
+
+def _best_scores(pairs, v):
+    """The sweep on the selectable pairs (rows, cols, starts, backup): for every row i,
+    max_j R_b[i, j] + V_b[i, j] v[j] over its pairs, which is the backup at j*."""
+    _, cols, starts, backup = pairs
+    return np.maximum.reduceat(_scores(backup, v, cols), starts)
+
+
+def _selectable(select, pairs, v, r, direction, block=64):
+    """Value iteration's action elimination (MacQueen, 1967): the pairs (i, j), of `pairs`
+    (None: all), that a later sweep can still select. With contraction factor c every
+    later iterate lies within r = c/(1-c) |v - v_prev| of the fixed point, so within 2r
+    of v; if the iteration rises (direction 1), between v and v + r; if it falls,
+    between v - r and v. A score R_b + V_b v[j] grows with v[j], so j can win row i only
+    if its score at the upper end reaches the row's best score at the lower end. Returns
+    (rows, cols, starts, the backup on them): the pairs flat, row by row, each row's
+    first at `starts`; every row keeps its best pair."""
+    r = r * (1 if direction else 2) + 1e-9 * max(1.0, float(np.max(np.abs(v))))  # + rounding
+    lo, hi = v - (r if direction <= 0 else 0.0), v + (r if direction >= 0 else 0.0)
+    if pairs is None:  # all pairs, a block of rows at a time
+        n = len(v)
+        keep = np.empty(select[0].shape, bool)
+        for i in range(0, n, block):
+            part = tuple(M[i:i + block] for M in select)
+            best_lo = _scores(part, lo).max(axis=1, keepdims=True)
+            keep[i:i + block] = _scores(part, hi) >= best_lo
+        rows, cols = np.nonzero(keep)
+        backup = _take(select, (rows, cols))
+    else:
+        rows, cols, starts, backup = pairs
+        best_lo = np.maximum.reduceat(_scores(backup, lo, cols), starts)
+        keep = _scores(backup, hi, cols) >= best_lo[rows]
+        rows, cols, backup = rows[keep], cols[keep], _take(backup, keep)
+    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    return rows, cols, starts, backup
+
+
+def _take(backup, index):
+    """The backup (R_b, V_lo, V_hi) at `index`, V_hi still V_lo itself where it was."""
+    R, lo = backup[0][index], backup[1][index]
+    return R, lo, lo if backup[2] is backup[1] else backup[2][index]
 
 
 def _evaluate(backup, v, best):

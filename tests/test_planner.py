@@ -739,6 +739,58 @@ def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs():
         assert steps >= 8
 
 
+def plain_value_iteration(select, evaluate, tol, max_iters):
+    """The iteration of `solve` written out, every pair swept: v = 0; v <- plan_step's
+    backup until no entry changes by more than tol."""
+    v, change = np.zeros(len(select[0])), np.inf
+    for it in range(1, max_iters + 1):
+        v_new = planner.plan_step(select, evaluate, v)[1]
+        change, v = float(np.max(np.abs(v_new - v))), v_new
+        if change <= tol:
+            return v, {"iterations": it, "converged": True, "change": change}
+    return v, {"iterations": max_iters, "converged": False, "change": change}
+
+
+@settings(max_examples=150, **SETTINGS)
+@given(data=st.data(), n=st.integers(1, 80), targets=st.booleans(), edges=st.booleans(),
+       r_lo=st.sampled_from([-50.0, 0.0]), v_hi=st.sampled_from([0.5, 0.9, 0.99]),
+       dtype=st.sampled_from([np.float32, np.float64]))
+def test_value_iteration_on_selectable_pairs_is_the_plain_iteration(
+        data, n, targets, edges, r_lo, v_hi, dtype):
+    """The iteration of Eq. 3 and of the pessimistic backup sweeps only the pairs that can
+    still be selected (action elimination); its iterates, iteration count and last
+    change are exactly (==) those of the iteration over every pair, with rewards of
+    either sign (iterates that rise, fall, or both), trusted edges, discounts up to 0.99
+    and float32 or float64 pair values (n > 64 crosses a row block)."""
+    rewards = st.floats(r_lo, 50.0, width=32)
+    discounts = st.floats(0.0, float(np.float32(v_hi)), width=32)
+    R, Rt = (data.draw(hnp.arrays(dtype, (n, n), elements=rewards)) for _ in range(2))
+    V, Vt = (data.draw(hnp.arrays(dtype, (n, n), elements=discounts)) for _ in range(2))
+    E = np.array(data.draw(hnp.arrays(bool, (n, n)))) if edges else None
+    select, evaluate = planner.backups(R, V, *((Rt, Vt) if targets else (None, None)),
+                                       pessimistic=targets, edges=E)
+    assert evaluate is select  # the contractions, which the elimination needs
+    v, info = planner._value_iteration(select, evaluate, 1e-6, 5000)
+    v_ref, info_ref = plain_value_iteration(select, evaluate, 1e-6, 5000)
+    np.testing.assert_array_equal(v, v_ref)
+    assert info == info_ref
+
+
+def test_action_elimination_keeps_few_pairs_near_the_fixed_point():
+    """Near the fixed point the selectable pairs are few (here below 2% of 300^2), and
+    they hold every row's best pair there."""
+    rng = np.random.default_rng(3)
+    n = 300
+    R, V = rng.uniform(0.0, 1.0, (n, n)), rng.uniform(0.0, 0.99, (n, n))
+    select, evaluate = planner.backups(R, V)
+    v, _ = planner._value_iteration(select, evaluate, 1e-9, 10_000)
+    change = float(np.max(np.abs(planner.plan_step(select, evaluate, v)[1] - v)))
+    rows, cols, starts, _ = planner._selectable(select, None, v, 0.99 / 0.01 * change, 1)
+    assert len(cols) < 0.02 * n * n and np.array_equal(starts, np.searchsorted(rows, np.arange(n)))
+    best = planner.plan_step(select, evaluate, v)[0]
+    assert set(zip(range(n), best)) <= set(zip(rows, cols))
+
+
 # ---- policy iteration of the pessimistic backup ------------------------------------------
 
 @settings(max_examples=100, **SETTINGS)
