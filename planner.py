@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gcplan import reached
+
 
 # ---- the paper: the waypoint DP (Eq. 3, Eq. 7) and Algorithm 2 -------------------------
 
@@ -170,6 +172,7 @@ class PlanConfig:
     max_segment: int = None       # k_max: trust only pairs with V >= gamma^k_max
     pessimistic: bool = False     # select and evaluate by the lowest backup of Q/Q', R/R'
     k_nearest: int = None         # of each waypoint's trusted pairs keep the k nearest (SGM)
+    cleanup: float = None         # m: drop an edge not traversed in m x its predicted steps (SGM)
 
     def __post_init__(self):
         if self.solver not in ("iterate", "policy"):
@@ -181,6 +184,9 @@ class PlanConfig:
                                                and self.max_segment is not None):
             raise ValueError(f"k_nearest must be None or an integer >= 1, with max_segment set, "
                              f"got {self.k_nearest}")
+        if self.cleanup is not None and not (isinstance(self.cleanup, (int, float))
+                                             and self.cleanup > 0 and np.isfinite(self.cleanup)):
+            raise ValueError(f"cleanup must be None or a number > 0, got {self.cleanup}")
 
 
 class Planner:
@@ -195,11 +201,13 @@ class Planner:
     pre-planning and acting; see `solve`). `preplanned` may give
     `pair_values(agent, W, W)` already computed (with targets), so that several variants
     share one pre-plan. With a cut-off, R, R' and Q' run only on the pairs that can be
-    selected (`pair_values`' `trust`), in the pre-plan and in acting.
+    selected (`pair_values`' `trust`), in the pre-plan and in acting. `cleanup` removes,
+    while acting, the edges that fail (`_clean_up`); it needs `delta`, the reach test's
+    scale (`gcplan.reached`).
     """
 
     def __init__(self, agent, waypoints, reward_range=None, plan=None, preplanned=None,
-                 chunk_pairs=4096, all_pairs=False):
+                 chunk_pairs=4096, all_pairs=False, delta=None):
         self.agent, self.chunk_pairs = agent, chunk_pairs
         self.plan = plan = PlanConfig() if plan is None else plan
         self.gamma, self.targets = agent.cfg.gamma, agent.cfg.clipped
@@ -215,13 +223,24 @@ class Planner:
         self.W = self._states("waypoints", waypoints)
         self.trust = None if plan.max_segment is None else self.gamma ** plan.max_segment
         self.all_pairs = all_pairs
+        if plan.cleanup is not None and delta is None:
+            raise ValueError("the cleanup needs delta, the scale of the reach test")
+        self.delta = delta
         if preplanned is None:
             pv = self.pairs(self.W, self.targets)
         else:
             pv = self._project({k: np.array(x) for k, x in preplanned.items()})
+        self.removed = np.zeros((len(self.W),) * 2, bool)  # the edges the cleanup dropped
+        self.cleanups = 0
+        self._solve(pv)
+        self._preplan = pv if plan.cleanup is not None else None  # kept to re-solve
+        self.start_episode()
+
+    def _solve(self, pv):
+        """Algorithm 2's pre-plan: V(w) for every waypoint (`solve`) on the trusted edges."""
         targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
-        self.v, self.info = solve(pv["R"], pv["V"], *targets, edges=self.trusted(pv),
-                                  solver=plan.solver, pessimistic=plan.pessimistic,
+        self.v, self.info = solve(pv["R"], pv["V"], *targets, edges=self._edges(pv),
+                                  solver=self.plan.solver, pessimistic=self.plan.pessimistic,
                                   return_info=True)
 
     def _states(self, name, S):
@@ -273,14 +292,55 @@ class Planner:
         targets = self.targets and (evaluate or self.plan.pessimistic)
         pv = self.pairs(self._states("the state", np.reshape(s, (1, -1))), targets)
         select, evaluation = backups(pv["R"], pv["V"], pv.get("R_target"), pv.get("V_target"),
-                                     self.plan.pessimistic, self.trusted(pv))
+                                     self.plan.pessimistic, self._edges(pv, nearest=True))
         j, value = plan_step(select, evaluation, self.v)
         return int(j[0]), float(value[0]), pv
 
     def act(self, s):
         """s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s'); return pi_{s_next}(s)."""
         j, _, pv = self._next_waypoint(s)
+        if self.plan.cleanup is not None:
+            j, pv = self._clean_up(s, j, pv)
         return int(pv["a"][0, j])
+
+    def start_episode(self):
+        """A new episode begins: no waypoint is being pursued."""
+        self._commit = None  # (j pursued, i the waypoint it is pursued from, deadline step)
+        self._step = 0
+
+    def _edges(self, pv, nearest=False):
+        """The usable pairs (`trusted`, `usable_pairs`; None: all) without the edges the
+        cleanup removed: those of the waypoints or, with `nearest`, for a state's pair
+        values the edges of the waypoint nearest to it (the largest V_w(s)). A row whose
+        trusted pairs were all removed keeps its other pairs that are not removed."""
+        edges = self.trusted(pv)
+        if not self.cleanups:
+            return edges
+        removed = self.removed[np.argmax(pv["V"], axis=1)] if nearest else self.removed
+        return ~removed if edges is None else usable_pairs(edges & ~removed) & ~removed
+
+    def _clean_up(self, s, j, pv):
+        """SGM's cleanup, with Algorithm 2's re-planning at every step. Selecting w_j starts
+        pursuing it from w_i, the waypoint nearest to s (largest V_{w_i}(s)), with a
+        deadline of m log_gamma V_{w_j}(s) steps: m times the steps the agent predicts
+        (m = plan.cleanup). Reaching w_j starts anew, selecting another waypoint ends it.
+        If w_j is still selected at the deadline and not reached, the edge (w_i, w_j) has
+        failed: it is removed, V(w) re-solved without it, and s plans again. Removed
+        edges stay removed for the planner's later episodes, too."""
+        step, commit = self._step, self._commit
+        self._step += 1
+        pursued = commit is not None and commit[0] == j and not reached(s, self.W[j], self.delta)
+        if pursued and step >= commit[2]:
+            self.removed[commit[1], j] = True
+            self.cleanups += 1
+            self._solve(self._preplan)
+            j, _, pv = self._next_waypoint(s)
+            pursued = False
+        if not pursued:
+            V = float(pv["V"][0, j])
+            steps = np.log(V) / np.log(self.gamma) if V > 0 else np.inf
+            self._commit = (j, int(np.argmax(pv["V"][0])), step + np.ceil(self.plan.cleanup * steps))
+        return j, pv
 
     def value(self, s):
         """The planner's estimate V(s) of the external discounted return from s: one
@@ -295,6 +355,7 @@ def plan_episode(env, planner, seed):
     Returns (undiscounted external return, discounted return sum_t gamma^t r_t, and the
     planner's estimate V(s_0) of the latter, Sec. 4.3)."""
     s, _ = env.reset(seed=seed)
+    planner.start_episode()
     estimate, gamma = planner.value(s), planner.gamma
     total, discounted, discount, done = 0.0, 0.0, 1.0, False
     while not done:

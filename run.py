@@ -112,6 +112,8 @@ PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
                                             pessimistic=True),  # + the min selects, too
     "bounds+cutoff+pessimistic+knn": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
                                                 k_nearest=10),  # + 10 nearest edges (SGM)
+    "bounds+cutoff+pessimistic+cleanup": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
+                                                    cleanup=2.0),  # + failed edges dropped (SGM)
 }
 
 # ---- one seed ------------------------------------------------------------------------
@@ -249,7 +251,7 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
             results[name] = dict(results[same[0]])
             continue
         results[name] = plan_evaluate(agent, plan, waypoints, buffer.reward_range(), preplanned,
-                                      env, seeds)
+                                      env, seeds, delta)
         results[name]["plan_seconds"] += preplan_s
     results[method].update(gc_return=gc_true, gc_value_true=gc_true, gc_value_est=gc_est,
                            train_terminations=terminations,
@@ -257,7 +259,7 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     return results, waypoints
 
 
-def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds):
+def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, delta):
     """Waypoint planning (Algorithm 2) with the planner variant `plan`: one episode per
     seed, re-planning at every step (Sec. 4.2). Mean return, the discounted return and
     the planner's estimate V(s_0) of it (Sec. 4.3), whether the DP converged, and the
@@ -266,13 +268,14 @@ def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds):
     t = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
-        planner = Planner(agent, waypoints, reward_range, plan, preplanned=preplanned)
-    runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
+        planner = Planner(agent, waypoints, reward_range, plan, preplanned=preplanned, delta=delta)
+        runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
+    cleanups = {} if plan.cleanup is None else {"plan_cleanups": float(planner.cleanups)}
     return {"external_return": float(runs[:, 0].mean()), "ext_value_true": float(runs[:, 1].mean()),
             "ext_value_est": float(runs[:, 2].mean()),
             "plan_converged": float(planner.info["converged"]),
             "plan_iterations": float(planner.info["iterations"]),
-            "plan_seconds": time.perf_counter() - t}
+            "plan_seconds": time.perf_counter() - t, **cleanups}
 
 
 def cartpole_step(env, states, action):
@@ -961,7 +964,8 @@ def _write_results(s, out, config, failed, stopped):
 
 # ---- python run.py replan RUN: the planner variants on the saved agents ------------------
 
-REPLAN_FIELDS = ("path", "variant", "return", "worst", "true", "estimate", "converged", "preplan_s")
+REPLAN_FIELDS = ("path", "variant", "return", "worst", "true", "estimate", "converged", "preplan_s",
+                 "cleanups")
 
 
 def replan_one(task):
@@ -974,17 +978,19 @@ def replan_one(task):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
         t = time.perf_counter()
-        planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]), PLANNERS[variant])
+        planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]), PLANNERS[variant],
+                          delta=arrays["delta"])
         preplan = time.perf_counter() - t
-    runs = np.array([plan_episode(env, planner, 10_000 + i) for i in range(episodes)])
+        runs = np.array([plan_episode(env, planner, 10_000 + i) for i in range(episodes)])
     return {"path": path, "variant": variant, "return": runs[:, 0].mean(),
             "worst": runs[:, 0].min(), "true": runs[:, 1].mean(), "estimate": runs[:, 2].mean(),
-            "converged": bool(planner.info["converged"]), "preplan_s": preplan}
+            "converged": bool(planner.info["converged"]), "preplan_s": preplan,
+            "cleanups": planner.cleanups}
 
 
 def _check_agent(path, env):
-    """A ValueError naming `path` unless it holds a goal-conditioned agent with waypoints
-    and a reward range for the states and actions of `env`."""
+    """A ValueError naming `path` unless it holds a goal-conditioned agent with waypoints,
+    a reward range and delta for the states and actions of `env`."""
 
     agent, arrays = Agent.load(path)
     dims = (env.observation_space.shape[0], env.action_space.n)
@@ -1002,6 +1008,9 @@ def _check_agent(path, env):
     if reward_range is None or reward_range.shape != (2,) \
             or not np.all(np.isfinite(reward_range)):
         raise ValueError(f"{path}: no finite reward range (lo, hi) saved with the agent")
+    delta = arrays.get("delta")
+    if delta is None or delta.shape != dims[:1] or not np.all(delta > 0):
+        raise ValueError(f"{path}: no positive delta (the reach test's scale) saved with the agent")
 
 
 def replan(run_dir, episodes=20, jobs=0):
@@ -1041,7 +1050,7 @@ def replan(run_dir, episodes=20, jobs=0):
              f"({len(paths) - len(bad)} seeds, {episodes} episodes each; mean +- std over "
              "seeds)", "",
              "| variant | return | worst episode | discounted return | estimate V(s0) | "
-             "converged | pre-plan s |", "|---|---|---|---|---|---|---|"]
+             "converged | pre-plan s | edges cleaned up |", "|---|---|---|---|---|---|---|---|"]
     for v in PLANNERS:
         rs = [r for r in results if r["variant"] == v]
         col = lambda k: np.array([r[k] for r in rs], float)
@@ -1051,7 +1060,7 @@ def replan(run_dir, episodes=20, jobs=0):
                          f"{col('true').mean():.1f} +- {col('true').std():.1f} | "
                          f"{col('estimate').mean():.1f} +- {col('estimate').std():.1f} | "
                          f"{int(col('converged').sum())}/{len(rs)} | "
-                         f"{col('preplan_s').mean():.1f} |")
+                         f"{col('preplan_s').mean():.1f} | {col('cleanups').mean():.1f} |")
     if bad:
         lines += ["", "Not replanned:"] + [f"- {message}" for message in bad.values()]
     text = "\n".join(lines) + "\n"

@@ -283,22 +283,23 @@ def test_replan_replans_the_saved_agents_with_the_numbers_of_a_direct_planner(ru
         (p, v) for p in paths for v in run.PLANNERS)
     env = gym.make("CartPole-v1")
     for path in paths:
-        for variant in ("paper", run.Experiment.planner):
+        for variant in ("paper", run.Experiment.planner, "bounds+cutoff+pessimistic+cleanup"):
             agent, arrays = Agent.load(path)
             planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]),
-                              run.PLANNERS[variant])
+                              run.PLANNERS[variant], delta=arrays["delta"])
             runs = np.array([plan_episode(env, planner, 10_000 + i) for i in range(2)])
             row = next(r for r in rows if r["path"] == path and r["variant"] == variant)
             assert float(row["return"]) == runs[:, 0].mean()
             assert float(row["true"]) == runs[:, 1].mean()
             assert float(row["estimate"]) == runs[:, 2].mean()
+            assert int(row["cleanups"]) == planner.cleanups
     text = (run_copy / "replan.md").read_text()
     assert "(2 seeds, 2 episodes each" in text and "Not replanned" not in text
     for variant in run.PLANNERS:
         assert f"| {variant} |" in text
 
 
-@pytest.mark.parametrize("damage", ["truncated", "text", "diverged", "other sizes"])
+@pytest.mark.parametrize("damage", ["truncated", "text", "diverged", "other sizes", "no delta"])
 def test_replan_lists_a_damaged_seed_and_replans_the_others(run_copy, damage):
     bad = run_copy / "seed1_planner.npz"
     if damage == "truncated":
@@ -309,6 +310,9 @@ def test_replan_lists_a_damaged_seed_and_replans_the_others(run_copy, damage):
         agent, arrays = Agent.load(bad)
         agent.R.online.flat[:] = np.nan
         agent.save(bad, **arrays)
+    elif damage == "no delta":  # saved without the reach test's scale
+        agent, arrays = Agent.load(bad)
+        agent.save(bad, waypoints=arrays["waypoints"], reward_range=arrays["reward_range"])
     else:  # an agent for 3-dimensional states
         agent = Agent(3, 2, AgentConfig(hidden=(8,)), np.random.default_rng(0))
         agent.save(bad, waypoints=np.zeros((5, 3)), reward_range=(1.0, 1.0))

@@ -723,11 +723,13 @@ def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs():
 
     agent, W = spread_agent()
     env = gym.make("CartPole-v1")
+    delta = np.array([0.01, 0.1, 0.01, 0.15], np.float32)  # CartPole's scale, about
     for name in PLANNERS:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            fast = planner.Planner(agent, W, (1.0, 1.0), PLANNERS[name])
-            ref = planner.Planner(agent, W, (1.0, 1.0), PLANNERS[name], all_pairs=True)
+            fast = planner.Planner(agent, W, (1.0, 1.0), PLANNERS[name], delta=delta)
+            ref = planner.Planner(agent, W, (1.0, 1.0), PLANNERS[name], all_pairs=True,
+                                  delta=delta)
         np.testing.assert_array_equal(fast.v, ref.v)
         assert fast.info == ref.info
         s, done, steps = env.reset(seed=3)[0], False, 0
@@ -875,6 +877,80 @@ def test_k_nearest_keeps_the_k_closest_usable_pairs_of_each_row(seed, k):
         v = planner.solve(projected["R"], projected["V"], projected["R_target"],
                           projected["V_target"], edges=kept, pessimistic=True)
     np.testing.assert_array_equal(p.v, v)
+
+
+
+# ---- the cleanup of failed edges while acting (SGM) ---------------------------------------
+
+def stuck(p, s, steps):
+    """Act `steps` times from s in a world where nothing moves (no waypoint is ever reached
+    unless s already is there); returns, per step, the waypoint pursued (after any cleanup)
+    and the cleanups done so far."""
+    out = []
+    for _ in range(steps):
+        p.act(s)
+        out.append((p._commit[0], p.cleanups))
+    return out
+
+
+@settings(max_examples=20, **SETTINGS)
+@given(seed=st.integers(0, 3), state=st.integers(0, 2**32 - 1), m=st.sampled_from([0.5, 1.0, 2.0]))
+def test_cleanup_removes_a_pursued_edge_at_its_deadline_and_resolves(seed, state, m):
+    """In a world where nothing moves, the waypoint pursued from s is dropped after
+    ceil(m log_gamma V_{w_j}(s)) steps: then, and not before, the edge (nearest waypoint,
+    w_j) is removed, V(w) is the pre-plan's solve without the removed edges, s plans on
+    the edges left (its next waypoint is another one) and the deadline starts anew; an
+    edge is removed once; until the first removal it acts as the planner without cleanup."""
+    agent, W = spread_agent(seed)
+    base = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True)
+    s = np.random.default_rng(state).standard_normal(4).astype(np.float32) * 3
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = planner.Planner(agent, W, (1.0, 1.0), replace(base, cleanup=m), delta=np.full(4, 1e-3))
+        plain = planner.Planner(agent, W, (1.0, 1.0), base)
+        pv = planner.pair_values(agent, s[None], W)
+        nearest = int(np.argmax(pv["V"][0]))
+        log = stuck(p, s, 60)
+    first = log[0][0]
+    deadline = int(np.ceil(m * np.log(pv["V"][0, first]) / np.log(agent.cfg.gamma)))
+    assert first == plain._next_waypoint(s)[0]
+    if deadline >= 60:
+        assert p.cleanups == 0
+        return
+    assert [c for _, c in log[:deadline]] == [0] * deadline and log[deadline][1] == 1
+    assert p.removed[nearest, first] and p.removed.sum() == p.cleanups
+    assert np.all(p.removed[np.arange(len(W)) != nearest] == 0)  # only s's nearest loses edges
+    assert log[deadline][0] != first
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        projected = p.pairs(W, True)
+        edges = planner.usable_pairs(p.trusted(projected) & ~p.removed) & ~p.removed
+        v = planner.solve(projected["R"], projected["V"], projected["R_target"],
+                          projected["V_target"], edges=edges, pessimistic=True)
+    np.testing.assert_array_equal(p.v, v)
+
+
+def test_cleanup_leaves_reached_waypoints_and_other_planners_alone():
+    """Where every waypoint counts as reached (a huge delta) no edge ever fails: the planner
+    with cleanup acts and estimates exactly as the one without; a new episode ends the
+    pursuit; without delta the cleanup is refused."""
+    agent, W = spread_agent(1)
+    base = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True)
+    s = np.full(4, 2.0, np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = planner.Planner(agent, W, (1.0, 1.0), replace(base, cleanup=0.5), delta=np.full(4, 1e9))
+        plain = planner.Planner(agent, W, (1.0, 1.0), base)
+    for _ in range(50):
+        assert p.act(s) == plain.act(s) and p.value(s) == plain.value(s)
+    assert p.cleanups == 0 and p._commit is not None
+    p.start_episode()
+    assert p._commit is None and p._step == 0
+    with pytest.raises(ValueError, match="delta"):
+        planner.Planner(agent, W, (1.0, 1.0), replace(base, cleanup=2.0))
+    for bad in (0, -1.0, float("inf"), "2"):
+        with pytest.raises(ValueError, match="cleanup"):
+            planner.PlanConfig(cleanup=bad)
 
 
 # ---- bad input: a clear error, not a traceback or a silent wrong answer ------------------
