@@ -173,6 +173,7 @@ class PlanConfig:
     pessimistic: bool = False     # select and evaluate by the lowest backup of Q/Q', R/R'
     k_nearest: int = None         # of each waypoint's trusted pairs keep the k nearest (SGM)
     cleanup: float = None         # m: drop an edge not traversed in m x its predicted steps (SGM)
+    commit: bool = False          # follow a chosen waypoint until reached or m x its steps (SGM)
 
     def __post_init__(self):
         if self.solver not in ("iterate", "policy"):
@@ -187,6 +188,9 @@ class PlanConfig:
         if self.cleanup is not None and not (isinstance(self.cleanup, (int, float))
                                              and self.cleanup > 0 and np.isfinite(self.cleanup)):
             raise ValueError(f"cleanup must be None or a number > 0, got {self.cleanup}")
+        if self.commit and self.cleanup is None:
+            raise ValueError("commit needs cleanup, the multiple m of the predicted steps that "
+                             "a waypoint is followed for")
 
 
 class Planner:
@@ -297,11 +301,21 @@ class Planner:
         return int(j[0]), float(value[0]), pv
 
     def act(self, s):
-        """s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s'); return pi_{s_next}(s)."""
+        """s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s'); return pi_{s_next}(s). With
+        `commit`, the waypoint chosen is followed, without re-planning, until it is reached
+        or its deadline (`_clean_up`) has passed."""
+        if self.plan.commit and self._following(s):
+            self._step += 1
+            return self.agent.act(s, self.W[self._commit[0]])
         j, _, pv = self._next_waypoint(s)
         if self.plan.cleanup is not None:
             j, pv = self._clean_up(s, j, pv)
         return int(pv["a"][0, j])
+
+    def _following(self, s):
+        """Whether the waypoint pursued is neither reached nor past its deadline."""
+        c = self._commit
+        return c is not None and self._step < c[2] and not reached(s, self.W[c[0]], self.delta)
 
     def start_episode(self):
         """A new episode begins: no waypoint is being pursued."""
@@ -312,29 +326,35 @@ class Planner:
         """The usable pairs (`trusted`, `usable_pairs`; None: all) without the edges the
         cleanup removed: those of the waypoints or, with `nearest`, for a state's pair
         values the edges of the waypoint nearest to it (the largest V_w(s)). A row whose
-        trusted pairs were all removed keeps its other pairs that are not removed."""
+        usable pairs were all removed keeps them: it needs a next waypoint, and the
+        other pairs' values were never computed (`pair_values`' trust)."""
         edges = self.trusted(pv)
         if not self.cleanups:
             return edges
+        usable = np.ones(pv["V"].shape, bool) if edges is None else usable_pairs(edges)
         removed = self.removed[np.argmax(pv["V"], axis=1)] if nearest else self.removed
-        return ~removed if edges is None else usable_pairs(edges & ~removed) & ~removed
+        kept = usable & ~removed
+        return kept | (usable & ~kept.any(axis=1, keepdims=True))
 
     def _clean_up(self, s, j, pv):
         """SGM's cleanup, with Algorithm 2's re-planning at every step. Selecting w_j starts
         pursuing it from w_i, the waypoint nearest to s (largest V_{w_i}(s)), with a
         deadline of m log_gamma V_{w_j}(s) steps: m times the steps the agent predicts
-        (m = plan.cleanup). Reaching w_j starts anew, selecting another waypoint ends it.
-        If w_j is still selected at the deadline and not reached, the edge (w_i, w_j) has
+        (m = plan.cleanup). Reaching w_j starts anew, selecting another waypoint ends it
+        (with `commit`, only reaching it or the deadline). If w_j is still selected (with
+        `commit`: followed) at the deadline and not reached, the edge (w_i, w_j) has
         failed: it is removed, V(w) re-solved without it, and s plans again. Removed
         edges stay removed for the planner's later episodes, too."""
         step, commit = self._step, self._commit
         self._step += 1
-        pursued = commit is not None and commit[0] == j and not reached(s, self.W[j], self.delta)
-        if pursued and step >= commit[2]:
-            self.removed[commit[1], j] = True
-            self.cleanups += 1
-            self._solve(self._preplan)
-            j, _, pv = self._next_waypoint(s)
+        unreached = commit is not None and not reached(s, self.W[commit[0]], self.delta)
+        pursued = unreached and commit[0] == j
+        if unreached and step >= commit[2] and (pursued or self.plan.commit):
+            if not self.removed[commit[1], commit[0]]:  # else kept as a row's last edge
+                self.removed[commit[1], commit[0]] = True
+                self.cleanups += 1
+                self._solve(self._preplan)
+                j, _, pv = self._next_waypoint(s)
             pursued = False
         if not pursued:
             V = float(pv["V"][0, j])

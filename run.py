@@ -114,6 +114,9 @@ PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
                                                 k_nearest=10),  # + 10 nearest edges (SGM)
     "bounds+cutoff+pessimistic+cleanup": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
                                                     cleanup=2.0),  # + failed edges dropped (SGM)
+    "bounds+cutoff+pessimistic+cleanup+commit": PlanConfig(
+        bounds=True, max_segment=20, pessimistic=True, cleanup=2.0,
+        commit=True),  # + a waypoint followed until reached or failed, as SGM executes a plan
 }
 
 # ---- one seed ------------------------------------------------------------------------

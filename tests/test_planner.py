@@ -899,8 +899,9 @@ def test_cleanup_removes_a_pursued_edge_at_its_deadline_and_resolves(seed, state
     """In a world where nothing moves, the waypoint pursued from s is dropped after
     ceil(m log_gamma V_{w_j}(s)) steps: then, and not before, the edge (nearest waypoint,
     w_j) is removed, V(w) is the pre-plan's solve without the removed edges, s plans on
-    the edges left (its next waypoint is another one) and the deadline starts anew; an
-    edge is removed once; until the first removal it acts as the planner without cleanup."""
+    the edges left (its next waypoint is another one, if it has one left) and the
+    deadline starts anew; an edge is removed once; until the first removal it acts as the
+    planner without cleanup."""
     agent, W = spread_agent(seed)
     base = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True)
     s = np.random.default_rng(state).standard_normal(4).astype(np.float32) * 3
@@ -920,14 +921,69 @@ def test_cleanup_removes_a_pursued_edge_at_its_deadline_and_resolves(seed, state
     assert [c for _, c in log[:deadline]] == [0] * deadline and log[deadline][1] == 1
     assert p.removed[nearest, first] and p.removed.sum() == p.cleanups
     assert np.all(p.removed[np.arange(len(W)) != nearest] == 0)  # only s's nearest loses edges
-    assert log[deadline][0] != first
+    s_usable = planner.pair_values(agent, s[None], W, trust=agent.cfg.gamma ** 20)["usable"][0]
+    if (s_usable & ~p.removed[nearest]).any():  # else s keeps its last edge
+        assert log[deadline][0] != first
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         projected = p.pairs(W, True)
-        edges = planner.usable_pairs(p.trusted(projected) & ~p.removed) & ~p.removed
+        usable = planner.usable_pairs(p.trusted(projected))
+        kept = usable & ~p.removed
+        edges = kept | (usable & ~kept.any(axis=1, keepdims=True))
         v = planner.solve(projected["R"], projected["V"], projected["R_target"],
                           projected["V_target"], edges=edges, pessimistic=True)
     np.testing.assert_array_equal(p.v, v)
+
+
+@settings(max_examples=20, **SETTINGS)
+@given(seed=st.integers(0, 3), state=st.integers(0, 2**32 - 1))
+def test_commit_follows_the_chosen_waypoint_until_its_deadline(seed, state):
+    """With `commit` the waypoint w_j chosen at s_0 is followed, whatever the states that
+    come (none reaches it), by pi_{w_j}: no re-planning and no cleanup before its
+    deadline ceil(m log_gamma V_{w_j}(s_0)); at the deadline its edge from s_0's nearest
+    waypoint is removed and the planner chooses again."""
+    agent, W = spread_agent(seed)
+    rng = np.random.default_rng(state)
+    states = (rng.standard_normal((120, 4)) * 3).astype(np.float32)
+    plan = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True, cleanup=2.0,
+                              commit=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = planner.Planner(agent, W, (1.0, 1.0), plan, delta=np.full(4, 1e-3))
+        p.act(states[0])
+        j, nearest, deadline = p._commit
+        assert deadline == np.ceil(2.0 * np.log(planner.pair_values(agent, states[:1], W)["V"][0, j])
+                                   / np.log(agent.cfg.gamma))
+        for s in states[1:min(int(deadline), len(states))]:
+            assert p.act(s) == int(np.argmax(agent.q_values(s, W[j])[0]))
+            assert p._commit[0] == j and p.cleanups == 0
+        if deadline < len(states):
+            p.act(states[int(deadline)])
+            assert p.cleanups == 1 and p.removed[nearest, j] and p.removed.sum() == 1
+
+
+def test_cleanup_keeps_a_rows_last_edges_whose_values_exist():
+    """A waypoint (or a state) whose usable pairs were all removed keeps them: the pairs
+    outside were never evaluated (NaN under the trust cut-off), so the re-solve and the
+    acting must not read them. (Regression: such a row once fell back to every pair, and
+    the re-solve refused the NaN of R.)"""
+    agent, W = spread_agent(2)
+    plan = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True, cleanup=2.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = planner.Planner(agent, W, (1.0, 1.0), plan, delta=np.full(4, 1e-3))
+        usable = planner.usable_pairs(p.trusted(p._preplan))
+        i = int(np.argmin(usable.sum(axis=1)))  # a row with few usable pairs
+        assert usable[i].sum() < len(W) and np.isnan(p._preplan["R"][i][~usable[i]]).all()
+        p.removed[i] = True
+        p.cleanups = int(usable[i].sum())
+        np.testing.assert_array_equal(p._edges(p._preplan)[i], usable[i])
+        p._solve(p._preplan)  # refused NaN R before the fix
+        assert np.all(np.isfinite(p.v))
+        s = W[i] + 0.01
+        pv = p.pairs(s[None], True)
+        p.removed[int(np.argmax(pv["V"][0]))] = True  # every edge of s's nearest waypoint
+        assert np.isfinite(p.value(s)) and 0 <= p.act(s) < 2
 
 
 def test_cleanup_leaves_reached_waypoints_and_other_planners_alone():
@@ -951,6 +1007,8 @@ def test_cleanup_leaves_reached_waypoints_and_other_planners_alone():
     for bad in (0, -1.0, float("inf"), "2"):
         with pytest.raises(ValueError, match="cleanup"):
             planner.PlanConfig(cleanup=bad)
+    with pytest.raises(ValueError, match="commit needs cleanup"):
+        planner.PlanConfig(commit=True)
 
 
 # ---- bad input: a clear error, not a traceback or a silent wrong answer ------------------
