@@ -234,7 +234,8 @@ class Planner:
             pv = self.pairs(self.W, self.targets)
         else:
             pv = self._project({k: np.array(x) for k, x in preplanned.items()})
-        self.removed = np.zeros((len(self.W),) * 2, bool)  # the edges the cleanup dropped
+        # the edges the cleanup dropped, and how many
+        self.removed = None if plan.cleanup is None else np.zeros((len(self.W),) * 2, bool)
         self.cleanups = 0
         self._solve(pv)
         self._preplan = pv if plan.cleanup is not None else None  # kept to re-solve
@@ -332,9 +333,8 @@ class Planner:
         if not self.cleanups:
             return edges
         usable = np.ones(pv["V"].shape, bool) if edges is None else usable_pairs(edges)
-        removed = self.removed[np.argmax(pv["V"], axis=1)] if nearest else self.removed
-        kept = usable & ~removed
-        return kept | (usable & ~kept.any(axis=1, keepdims=True))
+        removed = self.removed[_nearest(pv)] if nearest else self.removed
+        return usable_pairs(usable & ~removed, fallback=usable)
 
     def _clean_up(self, s, j, pv):
         """SGM's cleanup, with Algorithm 2's re-planning at every step. Selecting w_j starts
@@ -359,7 +359,7 @@ class Planner:
         if not pursued:
             V = float(pv["V"][0, j])
             steps = np.log(V) / np.log(self.gamma) if V > 0 else np.inf
-            self._commit = (j, int(np.argmax(pv["V"][0])), step + np.ceil(self.plan.cleanup * steps))
+            self._commit = (j, int(_nearest(pv)[0]), step + np.ceil(self.plan.cleanup * steps))
         return j, pv
 
     def value(self, s):
@@ -387,10 +387,10 @@ def plan_episode(env, planner, seed):
 
 # ---- beyond the paper: the generalised backup, and the speed tricks ---------------------
 
-def usable_pairs(edges):
+def usable_pairs(edges, fallback=True):
     """The trusted pairs `edges`, except that a row with no trusted pair keeps all of its
-    pairs (a waypoint must always have a next one)."""
-    return edges | ~edges.any(axis=-1, keepdims=True)
+    pairs (a waypoint must always have a next one), or those of `fallback` if given."""
+    return edges | (fallback & ~edges.any(axis=-1, keepdims=True))
 
 
 def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
@@ -425,38 +425,38 @@ def plan_step(select, evaluate, v):
     return best, _backup(evaluate, v, best)
 
 
-def _discounts(backup, v):
+def _discounts(backup, v, cols=None):
     """V_b of `backups`, the discount V_{s'}(s) of Eq. 3 / Eq. 7 for the values v: V_lo
-    on the columns where v >= 0, V_hi elsewhere. (Rounding is monotone, so
-    V_b v[j] = min(V_lo v[j], V_hi v[j]) exactly.) Where v has both signs this builds a
-    new (N, N) array, once per iteration."""
+    where v[j] >= 0, V_hi elsewhere, j the column (or, for a backup taken at some pairs,
+    `cols`). (Rounding is monotone, so V_b v[j] = min(V_lo v[j], V_hi v[j]) exactly.)"""
     _, lo, hi = backup
-    if lo is hi or np.all(v >= 0):
+    if lo is hi or np.min(v) >= 0:
         return lo
-    return hi if np.all(v < 0) else np.where(v >= 0, lo, hi)
+    return hi if np.max(v) < 0 else np.where((v if cols is None else v[cols]) >= 0, lo, hi)
+
+
+def _scores(backup, v, cols=None):
+    """The scores of Eq. 3 / Eq. 7's selection, R_{s'}(s) + V_{s'}(s) V(s'), as
+    R_b + V_b v[j] for the backup (R_b, V_lo, V_hi) of `backups` and the values v, in
+    float64; j the column, or `cols` for a backup taken at some pairs (`_take`)."""
+    s = _discounts(backup, v, cols) * (v if cols is None else v[cols])
+    s += backup[0]
+    return s
 
 
 def _select(backup, v, block=64):
     """The selection of Eq. 3 / Eq. 7 (Algorithm 2's s_next), j*[i] = argmax_j
-    R_b[i, j] + V_b[i, j] v[j] for the backup (R_b, V_lo, V_hi) of `backups`, in float64, a block of rows at a time so that the scores stay in cache."""
-    R, V = backup[0], _discounts(backup, v)
-    n, m = R.shape
+    R_b[i, j] + V_b[i, j] v[j], a block of rows at a time so that the scores stay in cache."""
+    n = len(backup[0])
     best = np.empty(n, np.int64)
-    scores = np.empty((min(block, n), m))
     for lo in range(0, n, block):
-        hi = min(n, lo + block)
-        s = scores[:hi - lo]
-        np.multiply(V[lo:hi], v, out=s)
-        s += R[lo:hi]
-        np.argmax(s, axis=1, out=best[lo:hi])
+        best[lo:lo + block] = np.argmax(_scores(_take(backup, slice(lo, lo + block)), v), axis=1)
     return best
 
 
 def _backup(backup, v, best):
     """The value of Eq. 3 / Eq. 7 at the selection j* = best, R_b[i, j*] + V_b[i, j*] v[j*]."""
-    rows = np.arange(len(best))
-    R, lo, hi = (M[rows, best] for M in backup)
-    return R + np.where(v[best] >= 0, lo, hi) * v[best]
+    return _scores(_take(backup, (np.arange(len(best)), best)), v, best)
 
 
 def _value_iteration(select, evaluate, tol, max_iters, v=None):
@@ -487,24 +487,10 @@ def _contraction(select):
     return c if c < 1 else None
 
 
-def _scores(backup, v, cols=None):
-    """R_b + V_b x for the backup (R_b, V_lo, V_hi) and x = v[cols] (None: v along the
-    columns), V_b = V_lo where x >= 0 and V_hi elsewhere, computed as `_select` does
-    (bit for bit)."""
-    R, lo, hi = backup
-    x = v[None, :] if cols is None else v[cols]
-    if lo is hi or np.min(v) >= 0:
-        V = lo
-    else:
-        V = hi if np.max(v) < 0 else np.where(x >= 0, lo, hi)
-    s = V * x
-    s += R
-    return s
-
-
 def _best_scores(pairs, v):
-    """The sweep on the selectable pairs (rows, cols, starts, backup): for every row i,
-    max_j R_b[i, j] + V_b[i, j] v[j] over its pairs, which is the backup at j*."""
+    """One sweep of Eq. 3 (or the pessimistic backup) on the selectable pairs (rows,
+    cols, starts, backup): for every row i, max_j R_b[i, j] + V_b[i, j] v[j] over its
+    pairs, which is the backup at j*."""
     _, cols, starts, backup = pairs
     return np.maximum.reduceat(_scores(backup, v, cols), starts)
 
@@ -524,7 +510,7 @@ def _selectable(select, pairs, v, r, direction, block=64):
         n = len(v)
         keep = np.empty(select[0].shape, bool)
         for i in range(0, n, block):
-            part = tuple(M[i:i + block] for M in select)
+            part = _take(select, slice(i, i + block))
             best_lo = _scores(part, lo).max(axis=1, keepdims=True)
             keep[i:i + block] = _scores(part, hi) >= best_lo
         rows, cols = np.nonzero(keep)
@@ -548,10 +534,10 @@ def _evaluate(backup, v, best):
     """The exact value u of a fixed selection j* = best, with the discounts V_b that the
     signs of v pick: solve u = R_b[i, j*] + V_b[i, j*] u[j*]."""
     rows = np.arange(len(best))
-    R, lo, hi = (M[rows, best] for M in backup)
+    at_best = _take(backup, (rows, best))
     A = np.eye(len(best))
-    A[rows, best] -= np.where(v[best] >= 0, lo, hi)
-    return np.linalg.solve(A, R.astype(np.float64))
+    A[rows, best] -= _discounts(at_best, v, best)
+    return np.linalg.solve(A, at_best[0].astype(np.float64))
 
 
 def _policy_iteration(select, evaluate, tol, max_iters):
@@ -597,6 +583,11 @@ def reward_bounds(V, r_lo, r_hi, gamma):
     upper = r_hi * span if r_hi >= 0 else np.full_like(V, r_hi)
     lower = r_lo * span if r_lo <= 0 else np.full_like(V, r_lo)
     return lower, upper
+
+
+def _nearest(pv):
+    """The waypoint nearest to each state of the pair values pv: argmax_w V_w(s)."""
+    return np.argmax(pv["V"], axis=1)
 
 
 def _forward_rows(net, x, rows=None):

@@ -262,6 +262,19 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     return results, waypoints
 
 
+def plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta, preplanned=None):
+    """Algorithm 2 with the planner variant `plan`: the pre-plan over the waypoints, then
+    one episode per seed, re-planning at every step (`plan_episode`). Returns the planner,
+    the episodes' (return, discounted return, V(s0)) and the seconds of the pre-plan."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
+        t = time.perf_counter()
+        planner = Planner(agent, waypoints, reward_range, plan, preplanned=preplanned, delta=delta)
+        preplan = time.perf_counter() - t
+        runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
+    return planner, runs, preplan
+
+
 def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, delta):
     """Waypoint planning (Algorithm 2) with the planner variant `plan`: one episode per
     seed, re-planning at every step (Sec. 4.2). Mean return, the discounted return and
@@ -269,10 +282,8 @@ def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
     seconds of the DP and the episodes."""
 
     t = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
-        planner = Planner(agent, waypoints, reward_range, plan, preplanned=preplanned, delta=delta)
-        runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
+    planner, runs, _ = plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta,
+                                     preplanned)
     cleanups = {} if plan.cleanup is None else {"plan_cleanups": float(planner.cleanups)}
     return {"external_return": float(runs[:, 0].mean()), "ext_value_true": float(runs[:, 1].mean()),
             "ext_value_est": float(runs[:, 2].mean()),
@@ -977,14 +988,9 @@ def replan_one(task):
 
     path, env_id, variant, episodes = task
     agent, arrays = Agent.load(path)
-    env = gym.make(env_id)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
-        t = time.perf_counter()
-        planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]), PLANNERS[variant],
-                          delta=arrays["delta"])
-        preplan = time.perf_counter() - t
-        runs = np.array([plan_episode(env, planner, 10_000 + i) for i in range(episodes)])
+    planner, runs, preplan = plan_episodes(
+        agent, PLANNERS[variant], arrays["waypoints"], tuple(arrays["reward_range"]),
+        gym.make(env_id), [10_000 + i for i in range(episodes)], arrays["delta"])
     return {"path": path, "variant": variant, "return": runs[:, 0].mean(),
             "worst": runs[:, 0].min(), "true": runs[:, 1].mean(), "estimate": runs[:, 2].mean(),
             "converged": bool(planner.info["converged"]), "preplan_s": preplan,
