@@ -48,6 +48,7 @@ class AgentConfig:
     goal_chain: bool = False            # after reaching g, continue from there (no reset)
     # Beyond the paper: train on the pairs the planner asks about (README, "Beyond the paper").
     random_goal_p: float = 0.0          # share of minibatch goals drawn uniformly from the buffer
+    critics: int = 1                    # independent (Q, R) pairs with their targets (SoRB: 3)
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else."""
@@ -62,6 +63,8 @@ class AgentConfig:
             (self.batch_size >= 1 and self.buffer_size >= 1 and self.delta_steps >= 1,
              "batch_size, buffer_size and delta_steps must be positive"),
             (self.lr > 0 and 0 <= self.tau <= 1, f"need lr > 0 and tau in [0, 1], got {self.lr}, {self.tau}"),
+            (isinstance(self.critics, int) and not isinstance(self.critics, bool) and self.critics >= 1,
+             f"critics must be an integer >= 1, got {self.critics!r}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -169,31 +172,62 @@ def bootstrap(next_online, next_target, a_next, clipped):
     return next_target[rows, a_next]
 
 
+def _passes(members, x_both, B):
+    """Each member's (net, online output and cache on x_both, target output on the s' half)."""
+    return [(net, *net.online.forward(x_both), net.target(x_both[B:])) for net in members]
+
+
+def ensemble_mean(outputs):
+    """The members' mean of their outputs Q_k(s, ., g), the values pi_g is greedy on; one
+    member's own outputs unchanged."""
+    return outputs[0] if len(outputs) == 1 else np.mean(outputs, axis=0)
+
+
+def lowest(values):
+    """The members' elementwise minimum: the ensemble's pessimistic estimate (SoRB)."""
+    values = list(values)
+    return values[0] if len(values) == 1 else np.minimum.reduce(values)
+
+
 class Agent:
     """Q(s, a, g) and R(s, a, g) as UVFAs on concat(s, g), each with a target network.
 
     With `goal_conditioned=False` this is the standard-RL baseline of Sec. 4.2: the
     same Q-network fed an all-zero goal, learning the external reward, no R-network.
+    Beyond the paper, cfg.critics > 1 trains an ensemble of independently initialised
+    pairs (Q_k, R_k), each with its own target (SoRB): pi_g is greedy on the members'
+    mean Q, every member learns the value of that one policy, and V_g(s), R_g(s) are
+    the members' lowest (`policy_values`, planner.pair_values). `Q` and `R` are member 0.
     """
 
     def __init__(self, state_dim, n_actions, cfg, rng, goal_conditioned=True):
         self.cfg, self.state_dim, self.n_actions = cfg, state_dim, n_actions
         self.goal_conditioned = goal_conditioned
         sizes = (2 * state_dim, *cfg.hidden, n_actions)
-        self.Q = TDNet(sizes, rng)
-        self.R = TDNet(sizes, rng) if goal_conditioned else None
-        nets = [self.Q] if self.R is None else [self.Q, self.R]
-        # One flat array for Q and R (and one for Q' and R'): one Adam step and one Polyak
-        # update per TD update serve both networks; Adam is elementwise, so this is exact.
+        self.Qs = [TDNet(sizes, rng) for _ in range(cfg.critics)]
+        self.Rs = [TDNet(sizes, rng) for _ in range(cfg.critics)] if goal_conditioned else []
+        self.Q, self.R = self.Qs[0], (self.Rs[0] if goal_conditioned else None)
+        nets = self.Qs + self.Rs
+        # One flat array for all of Q and R (and one for Q' and R'): one Adam step and one
+        # Polyak update per TD update serve every network; Adam is elementwise, so this is exact.
         self.params, grad = mlp.join([net.online for net in nets])
         self.target_params, _ = mlp.join([net.target for net in nets])
         self.grad = grad  # the gradients of Q and R, written by their backward passes
         self.opt = Adam([self.params], lr=cfg.lr)
 
     def q_values(self, s, g):
-        """Q(s, ., g) for a batch (or one) of states and goals."""
+        """Q(s, ., g) for a batch (or one) of states and goals (the members' mean)."""
         s, g = np.broadcast_arrays(*np.atleast_2d(s, g))
-        return self.Q.online(np.concatenate([s, g], axis=-1))
+        x = np.concatenate([s, g], axis=-1)
+        return ensemble_mean([net.online(x) for net in self.Qs])
+
+    def policy_values(self, x):
+        """For rows x = concat(s, g): pi_g(s) = argmax_a Q(s, a, g) (the members' mean) and
+        V_g(s) = Q(s, pi_g(s), g), with an ensemble the members' lowest."""
+        qs = [net.online(x) for net in self.Qs]
+        a = np.argmax(ensemble_mean(qs), axis=1)
+        rows = np.arange(len(a))
+        return a, lowest(q[rows, a] for q in qs)
 
     def act(self, s, g, rng=None, epsilon=0.0):
         """pi_g(s) = argmax_a Q(s, a, g); with probability epsilon a uniform action."""
@@ -208,6 +242,7 @@ class Agent:
         y_Q = r_g + gamma (1 - d) min(Q(s', a', g), Q'(s', a', g))      (Eq. 6; Eq. 5)
         y_R = r   + gamma (1 - d) min(R(s', a', g), R'(s', a', g))      (Eq. 4 with Eq. 6)
         d = 1[terminated or r_g = 1];  L_R only where a = pi_g(s) (on-policy, Eq. 4).
+        An ensemble: a' and pi_g from the members' mean Q, each member's y from itself.
         """
         cfg = self.cfg
         s, a, s2 = batch["s"], batch["a"], batch["s2"]
@@ -222,19 +257,14 @@ class Agent:
             reward, done = batch["r"], batch["terminated"]
         discount = cfg.gamma * (1.0 - done.astype(np.float32))  # gamma (1 - d)
 
-        q_both, q_cache = self.Q.online.forward(x_both)
-        q, q_next = q_both[:B], q_both[B:]
-        q_next_target = self.Q.target(x_both[B:])
-        a_next = np.argmax(q_next if cfg.clipped else q_next_target, axis=1)
-        y_q = reward + discount * bootstrap(q_next, q_next_target, a_next, cfg.clipped)
-        losses = {"loss_q": self.Q.loss_grad(q, [c[:B] for c in q_cache], a, y_q)}
-        if self.R is not None:
-            r_both, r_cache = self.R.online.forward(x_both)
-            r_next_target = self.R.target(x_both[B:])
-            y_r = batch["r"] + discount * bootstrap(r_both[B:], r_next_target, a_next, cfg.clipped)
+        q_out = _passes(self.Qs, x_both, B)
+        a_next = np.argmax(ensemble_mean([o[B:] if cfg.clipped else t for _, o, _, t in q_out]), axis=1)
+        losses = {"loss_q": self._td_loss(q_out, reward, discount, a, a_next)}
+        if self.Rs:
+            r_out = _passes(self.Rs, x_both, B)
+            q = ensemble_mean([o[:B] for _, o, _, _ in q_out])
             on_policy = (a == np.argmax(q, axis=1)).astype(np.float32)
-            losses["loss_r"] = self.R.loss_grad(r_both[:B], [c[:B] for c in r_cache], a, y_r,
-                                                on_policy)
+            losses["loss_r"] = self._td_loss(r_out, batch["r"], discount, a, a_next, on_policy)
         if not all(np.isfinite(loss) for loss in losses.values()):
             values = ", ".join(f"{name} {loss:.3g}" for name, loss in losses.items())
             raise FloatingPointError(f"the TD loss diverged ({values})")
@@ -242,15 +272,27 @@ class Agent:
         polyak(self.target_params, self.params, cfg.tau)
         return losses
 
+    def _td_loss(self, passes, reward, discount, a, a_next, weight=None):
+        """The members' mean TD loss, y = reward + discount * bootstrap at the shared a'
+        (`bootstrap`: Eq. 6 or Eq. 5), each member's gradient into its own `online.grad`."""
+        B, total = len(a), 0.0
+        for net, both, cache, next_target in passes:
+            y = reward + discount * bootstrap(both[B:], next_target, a_next, self.cfg.clipped)
+            total += net.loss_grad(both[:B], [c[:B] for c in cache], a, y, weight)
+        return total / len(passes)
+
     def save(self, path, **arrays):
-        """Save Q, Q', R, R', the AgentConfig and any arrays (waypoints, delta) to one `.npz`."""
+        """Save Q, Q', R, R' (of every member), the AgentConfig and any arrays (waypoints,
+        delta) to one `.npz`."""
         mlp.save(path, **self._networks(), **arrays, config=json.dumps(asdict(self.cfg)))
 
     def _networks(self):
-        """The networks by the names that `save` gives them."""
-        nets = {"Q": self.Q.online, "Q_target": self.Q.target}
-        if self.R is not None:
-            nets.update(R=self.R.online, R_target=self.R.target)
+        """The networks by the names that `save` gives them: Q, Q_target, R, R_target for
+        member 0, Q1, Q1_target, ... for the other members of an ensemble."""
+        nets = {}
+        for name, members in (("Q", self.Qs), ("R", self.Rs)):
+            for k, net in enumerate(members):
+                nets.update({f"{name}{k or ''}": net.online, f"{name}{k or ''}_target": net.target})
         return nets
 
     @classmethod
@@ -284,6 +326,10 @@ class Agent:
             agent = cls(Q.sizes[0] // 2, Q.sizes[-1], cfg, np.random.default_rng(0), "R" in items)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{path}: {e}") from None
+        missing = [name for name in agent._networks() if not isinstance(items.get(name), MLP)]
+        if missing:
+            raise ValueError(f"{path}: AgentConfig.critics = {cfg.critics} needs the networks "
+                             f"{', '.join(missing)}, not in the file")
         for name, net in agent._networks().items():
             if items[name].sizes != net.sizes:
                 raise ValueError(f"{path}: network {name} has sizes {items[name].sizes}, but Q's "
@@ -357,12 +403,13 @@ def gc_evaluate(env, agent, delta, rng, episodes):
 
     Returns (true, estimate): the Monte-Carlo mean of the discounted goal-conditioned
     return gamma^T (0 if g is not reached; Fig. 1a/1b) and the mean of the agent's own
-    estimate max_a Q(s_0, a, g) over the same (s_0, g) (Sec. 4.3, Fig. 1e)."""
+    estimate V_g(s_0) = max_a Q(s_0, a, g) (`policy_values`) over the same (s_0, g)
+    (Sec. 4.3, Fig. 1e)."""
     true, estimate = 0.0, 0.0
     for _ in range(episodes):
         s, _ = env.reset(seed=int(rng.integers(2**31)))
         g = sample_goal(np.asarray(s, np.float32), delta, rng, agent.cfg.goal_d)
-        estimate += float(np.max(agent.q_values(s, g)))
+        estimate += float(agent.policy_values(np.concatenate([s, g])[None])[1][0])
         t, done = 0, False
         while not done:
             s, _, terminated, truncated, _ = env.step(agent.act(s, g))
@@ -408,7 +455,7 @@ def distance_calibration(agent, buffer, rng, pairs_per_k=128, far=40, short=20):
         return {}
     ij = np.concatenate(list(pairs.values()))
     k = np.concatenate([np.full(len(v), k) for k, v in pairs.items()])
-    V = np.max(agent.q_values(buffer.s[ij[:, 0]], buffer.s[ij[:, 1]]), axis=1)
+    V = agent.policy_values(np.concatenate([buffer.s[ij[:, 0]], buffer.s[ij[:, 1]]], axis=1))[1]
     gamma = agent.cfg.gamma
     d = np.log(np.clip(V.astype(np.float64), np.finfo(np.float32).tiny, gamma)) / np.log(gamma)
     out = {f"calib_d_k{key}": float(np.median(d[k == key])) for key in pairs}

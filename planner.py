@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gcplan import reached
+from gcplan import lowest, reached
 
 
 # ---- the paper: the waypoint DP (Eq. 3, Eq. 7) and Algorithm 2 -------------------------
@@ -117,6 +117,9 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
 
     a[i, j] = argmax_a Q(s_i, a, g_j),  V = Q(s_i, a, g_j),  R = R(s_i, a, g_j),
     and with `targets` the target networks' V' = Q'(s_i, a, g_j), R' = R'(s_i, a, g_j).
+    An ensemble (AgentConfig.critics): a from the members' mean Q, and each of V, R, V'
+    and R' the members' lowest (SoRB's pessimistic aggregate), so that every planner
+    reads the ensemble as one pessimistic network and its target.
     V and V' are clipped to [0, gamma]: the true V_g(s) = E[gamma^T] with T >= 1 lies
     there, and it keeps Eq. 3 a contraction. Pairs go through the networks in chunks of
     about `chunk_pairs`, so memory stays bounded whatever N is; the results, about
@@ -136,9 +139,10 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
                          f"above the memory budget of {memory_budget / 2**30:.1f} GiB: use fewer "
                          "waypoints, or raise memory_budget")
     gamma = agent.cfg.gamma
-    others = {"R": agent.R.online}
+    others = {"R": [net.online for net in agent.Rs]}  # an ensemble's members, each side
     if targets:
-        others.update(V_target=agent.Q.target, R_target=agent.R.target)
+        others.update(V_target=[net.target for net in agent.Qs],
+                      R_target=[net.target for net in agent.Rs])
     out = {name: np.empty((n, m), np.float32) for name in ("V", *others)}
     out["a"] = np.empty((n, m), np.int64)
     if trust is not None:
@@ -147,17 +151,17 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
     for lo in range(0, n, rows_per_chunk):
         hi = min(n, lo + rows_per_chunk)
         x = np.concatenate([np.repeat(S[lo:hi], m, axis=0), np.tile(G, (hi - lo, 1))], axis=1)
-        q = agent.Q.online(x)
-        a = np.argmax(q, axis=1)
+        a, V = agent.policy_values(x)
         pick = np.arange(len(a))
         out["a"][lo:hi] = a.reshape(hi - lo, m)
-        out["V"][lo:hi] = np.clip(q[pick, a], 0.0, gamma).reshape(hi - lo, m)
+        out["V"][lo:hi] = np.clip(V, 0.0, gamma).reshape(hi - lo, m)
         usable = None
         if trust is not None:
             out["usable"][lo:hi] = usable_pairs(out["V"][lo:hi] >= trust)
             usable = out["usable"][lo:hi].ravel()
-        for name, net in others.items():
-            out[name][lo:hi] = _forward_rows(net, x, usable)[pick, a].reshape(hi - lo, m)
+        for name, members in others.items():
+            out[name][lo:hi] = lowest(_forward_rows(net, x, usable)[pick, a]
+                                      for net in members).reshape(hi - lo, m)
     if targets:
         np.clip(out["V_target"], 0.0, gamma, out=out["V_target"])
     return out

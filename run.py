@@ -84,6 +84,7 @@ class Experiment:
     her_window: int = 10         # HER's K for `planner`; 0: the whole goal episode
     random_goals: float = 0.0    # share of `planner`'s minibatch goals drawn from the buffer
     spread: int = 0              # `planner`'s W by farthest-point sampling from this many states
+    critics: int = 1             # `planner`'s ensemble of independent (Q, R) pairs (SoRB: 3)
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
 
 
@@ -92,7 +93,7 @@ class Experiment:
 # minibatch goals drawn uniformly from the buffer (HER's window stays the paper's K = 10).
 BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper).
-PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0,
+PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0, critics=1,
              planner="paper")
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
@@ -124,7 +125,7 @@ PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
 def beyond_paper(s):
     """Whether `planner` trains or plans differently from the paper in the experiment s."""
     return (s.goals != "local" or s.chain or s.her_window != 10 or s.random_goals > 0
-            or s.spread > 0)
+            or s.spread > 0 or s.critics > 1)
 
 
 def methods_of(s):
@@ -154,12 +155,12 @@ def run_seed(spec):
 
 def make_config(s, method):
     """The AgentConfig of `method` in the experiment s: how it trains (Algorithm 1).
-    `planner_paper` trains as in the paper (its goals and HER window)."""
+    `planner_paper` trains as in the paper (its goals and HER window), `dqn` its one Q."""
     if method == "planner_paper":
         return AgentConfig(hidden=tuple(s.hidden))
     return AgentConfig(hidden=tuple(s.hidden), clipped=method != "planner_noclip", goals=s.goals,
                        goal_chain=s.chain, her_k=s.her_window or None,
-                       random_goal_p=s.random_goals)
+                       random_goal_p=s.random_goals, critics=1 if method == "dqn" else s.critics)
 
 
 def plan_config(s, method):
@@ -638,6 +639,8 @@ def parse_settings(argv):
                    help="share of `planner`'s minibatch goals drawn uniformly from the buffer")
     p.add_argument("--spread", type=int, help="`planner`'s waypoints by farthest-point sampling "
                    "from this many buffer states (0: uniform, the paper)")
+    p.add_argument("--critics", type=int, help="`planner`'s ensemble size: independent (Q, R) "
+                   "pairs, read by their lowest value (the paper: 1)")
     p.add_argument("--paper", action="store_true",
                    help="the paper's setting alone: its goals, HER window and planner")
     p.add_argument("--quick", action="store_true", help="a tiny run of the same code path")
@@ -661,6 +664,8 @@ def parse_settings(argv):
     if s.her_window < 0 or s.spread < 0 or not 0 <= s.random_goals <= 1:
         raise SystemExit(_fail("--her-window and --spread must not be negative, "
                                "--random-goals must lie in [0, 1]"))
+    if s.critics < 1:
+        raise SystemExit(_fail(f"--critics must be positive, got {s.critics}"))
     if s.jobs < 0:
         raise SystemExit(_fail(f"--jobs must not be negative, got {s.jobs}"))
     if s.eval_every > s.steps:

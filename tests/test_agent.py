@@ -244,6 +244,101 @@ def test_update_losses_random_batches(seed, clipped, terminated, r_g, actions):
     np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5, atol=1e-8)
 
 
+# ---- beyond the paper: an ensemble of critics (SoRB) ------------------------------------------
+
+def make_ensemble(clipped, seed, critics=2):
+    """A goal-conditioned agent of `critics` members whose networks and targets all differ."""
+    cfg = AgentConfig(hidden=(5,), gamma=0.9, tau=0.1, batch_size=B, clipped=clipped, critics=critics)
+    rng = np.random.default_rng(seed)
+    agent = Agent(STATE_DIM, N_ACTIONS, cfg, rng)
+    for td in agent.Qs + agent.Rs:
+        td.target.flat += rng.normal(0, 0.4, size=td.target.flat.size).astype(np.float32)
+    return agent
+
+
+def ensemble_hand_losses(agent, batch, clipped, shared=True):
+    """The members' mean TD losses: pi_g greedy on the members' mean Q, so a' = argmax of
+    the mean Q(s', ., g) (of the mean Q' unclipped), the R mask from the mean Q(s, ., g),
+    every member's target from itself and its own target network (Eq. 6/5, Eq. 4).
+    `shared=False`: each member its own a' and mask instead (a wrong reading)."""
+    gamma, rows, a = agent.cfg.gamma, np.arange(B), batch["a"]
+    x = np.concatenate([batch["s"], batch["g"]], 1)
+    x2 = np.concatenate([batch["s2"], batch["g"]], 1)
+    cont = gamma * (1.0 - (batch["terminated"] | (batch["r_g"] == 1)).astype(np.float64))
+    Qs = [(q64(m.online, x), q64(m.online, x2), q64(m.target, x2)) for m in agent.Qs]
+    a1 = np.argmax(np.mean([n if clipped else t for _, n, t in Qs], axis=0), axis=1)
+    greedy = np.argmax(np.mean([q for q, _, _ in Qs], axis=0), axis=1)
+    losses = {"loss_q": [], "loss_r": []}
+    for (q, n, t), R in zip(Qs, agent.Rs):
+        if not shared:
+            a1, greedy = np.argmax(n if clipped else t, axis=1), np.argmax(q, axis=1)
+        boot = np.minimum if clipped else (lambda online, target: target)
+        y_q = batch["r_g"] + cont * boot(n[rows, a1], t[rows, a1])
+        losses["loss_q"].append(np.mean((q[rows, a] - y_q) ** 2))
+        r, rn, rt = q64(R.online, x), q64(R.online, x2), q64(R.target, x2)
+        y_r = batch["r"] + cont * boot(rn[rows, a1], rt[rows, a1])
+        losses["loss_r"].append(np.mean((a == greedy) * (r[rows, a] - y_r) ** 2))
+    return {k: float(np.mean(v)) for k, v in losses.items()}
+
+
+@settings(deadline=None, max_examples=30)
+@given(seed=st.integers(0, 2**32 - 1), clipped=st.booleans(), critics=st.integers(2, 3),
+       actions=st.lists(st.integers(0, N_ACTIONS - 1), min_size=B, max_size=B))
+def test_an_ensemble_learns_the_value_of_one_policy(seed, clipped, critics, actions):
+    agent = make_ensemble(clipped, seed % 1000, critics)
+    batch = dict(make_batch(agent, seed), a=np.array(actions, np.int64))
+    expected = ensemble_hand_losses(agent, batch, clipped)
+    losses = agent.update(batch)
+    for key in ("loss_q", "loss_r"):
+        np.testing.assert_allclose(losses[key], expected[key], rtol=1e-5, atol=1e-8)
+
+
+def test_ensemble_hand_losses_tell_a_shared_policy_from_each_members_own():
+    """The batch of the test above distinguishes the shared a' and mask from each
+    member's own, so that test checks which one the update uses."""
+    differ = 0
+    for seed in range(20):
+        agent = make_ensemble(True, seed)
+        batch = make_batch(agent, seed)
+        shared, own = (ensemble_hand_losses(agent, batch, True, s) for s in (True, False))
+        differ += any(abs(shared[k] - own[k]) > 1e-4 * shared[k] for k in shared)
+    assert differ >= 10
+
+
+@pytest.mark.parametrize("clipped", [True, False])
+def test_an_ensemble_of_identical_members_is_the_single_agent(clipped):
+    """Members that start equal stay equal and do exactly what one agent does: every
+    update, every network and every value, bit for bit."""
+    single = make_agent(clipped, 4)
+    ensemble = make_ensemble(clipped, 9, critics=3)
+    for members, td in ((ensemble.Qs, single.Q), (ensemble.Rs, single.R)):
+        for member in members:
+            member.online.flat[...] = td.online.flat
+            member.target.flat[...] = td.target.flat
+    for step in range(5):
+        batch = make_batch(single, step)
+        assert ensemble.update(batch) == single.update(batch)
+    for members, td in ((ensemble.Qs, single.Q), (ensemble.Rs, single.R)):
+        for member in members:
+            np.testing.assert_array_equal(member.online.flat, td.online.flat)
+            np.testing.assert_array_equal(member.target.flat, td.target.flat)
+    x = np.random.default_rng(0).normal(size=(50, 2 * STATE_DIM)).astype(np.float32)
+    for got, want in zip(ensemble.policy_values(x), single.policy_values(x)):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_policy_values_of_an_ensemble():
+    """pi_g greedy on the members' mean Q; V_g(s) the members' lowest Q at that action."""
+    agent = make_ensemble(True, 3, critics=3)
+    x = np.random.default_rng(1).normal(size=(200, 2 * STATE_DIM)).astype(np.float32)
+    qs = np.array([q64(m.online, x) for m in agent.Qs])
+    a, V = agent.policy_values(x)
+    np.testing.assert_array_equal(a, np.argmax(qs.mean(axis=0), axis=1))
+    np.testing.assert_allclose(V, qs[:, np.arange(200), a].min(axis=0), rtol=1e-6)
+    assert np.any(a != np.argmax(qs[0], axis=1))  # the mean's action is not member 0's
+    np.testing.assert_array_equal(a, [agent.act(xi[:2], xi[2:]) for xi in x])
+
+
 def adam_step_expected(grad, lr, v0, b1=0.9, b2=0.999, eps=1e-8):
     """The parameter change of Adam's first step from m = 0, v = v0."""
     m = (1 - b1) * grad
@@ -494,15 +589,16 @@ class LineWorld:
 
 
 class TowardsGoal:
-    """pi_g walks towards g, Q(s, ., g) = (-g, g): max_a Q = |g|. Records the goals."""
+    """pi_g walks towards g, V_g(s) = |g|. Records the goals."""
     cfg = AgentConfig()
 
     def __init__(self):
         self.goals = []
 
-    def q_values(self, s, g):
-        self.goals.append(float(g[0]))
-        return np.array([[-g[0], g[0]]])
+    def policy_values(self, x):
+        g = x[0, 1]
+        self.goals.append(float(g))
+        return np.array([int(g > x[0, 0])]), np.array([abs(g)])
 
     def act(self, s, g):
         return int(g[0] > s[0])
@@ -612,7 +708,8 @@ def test_update_refuses_a_diverged_loss_and_leaves_the_networks_alone():
 
 @pytest.mark.parametrize("field, value", [
     ("goals", "fronteir"), ("gamma", 1.0), ("gamma", 0.0), ("her_k", 0),
-    ("random_goal_p", 1.5), ("epsilon", -0.1), ("batch_size", 0), ("lr", 0.0)])
+    ("random_goal_p", 1.5), ("epsilon", -0.1), ("batch_size", 0), ("lr", 0.0), ("critics", 0),
+    ("critics", 2.0)])
 def test_config_refuses_values_that_would_silently_mean_something_else(field, value):
     with pytest.raises(ValueError, match=field.split("_")[0]):
         AgentConfig(**{field: value})
@@ -635,12 +732,12 @@ def test_distance_calibration_of_a_perfect_and_a_constant_distance():
     buf = ReplayBuffer(400, 1)
     s = np.arange(401, dtype=np.float32)[:, None]
     buf.add(s[:-1], np.zeros(400, int), np.ones(400), np.zeros(400), s[1:], s[1:], np.zeros(400, bool))
-    agent.q_values = lambda x, g: np.repeat(gamma ** np.abs(g - x), 2, axis=1)
+    agent.policy_values = lambda x: (np.zeros(len(x), int), gamma ** np.abs(x[:, 1] - x[:, 0]))
     exact = gcplan.distance_calibration(agent, buf, np.random.default_rng(1), pairs_per_k=20)
     assert exact["calib_rank"] == pytest.approx(1.0) and exact["calib_false_short"] == 0.0
     for k in gcplan.CALIBRATION_K:
         assert exact[f"calib_d_k{k}"] == pytest.approx(k, rel=1e-4)
-    agent.q_values = lambda x, g: np.full((len(x), 2), gamma)
+    agent.policy_values = lambda x: (np.zeros(len(x), int), np.full(len(x), gamma))
     constant = gcplan.distance_calibration(agent, buf, np.random.default_rng(1), pairs_per_k=20)
     assert constant["calib_false_short"] == 1.0 and constant["calib_d_k160"] == pytest.approx(1.0)
     assert constant["calib_rank"] == 0.0

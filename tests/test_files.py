@@ -239,6 +239,22 @@ def test_agent_load_of_a_mismatched_file(tmp_path, case):
     assert expected in message
 
 
+def test_agent_load_of_an_ensemble_round_trip_and_a_missing_member(tmp_path):
+    agent = Agent(4, 2, AgentConfig(hidden=(8,), critics=3), np.random.default_rng(0))
+    agent.save(tmp_path / "e.npz")
+    loaded, _ = Agent.load(tmp_path / "e.npz")
+    assert loaded.cfg.critics == 3 and set(loaded._networks()) == set(agent._networks())
+    assert {"Q2", "R2_target"} <= set(agent._networks())
+    for name, net in agent._networks().items():
+        np.testing.assert_array_equal(loaded._networks()[name].flat, net.flat)
+    x = np.random.default_rng(1).normal(size=(20, 8)).astype(np.float32)
+    for got, want in zip(loaded.policy_values(x), agent.policy_values(x)):
+        np.testing.assert_array_equal(got, want)
+    items = {k: v for k, v in agent._networks().items() if k != "R2"}
+    mlp.save(tmp_path / "m.npz", **items, config=json.dumps(asdict(agent.cfg)))
+    assert "critics = 3 needs the networks R2" in _load_error(tmp_path / "m.npz")
+
+
 def test_agent_load_round_trip_is_exact(tmp_path):
     agent = _agent_file(tmp_path / "a.npz")
     loaded, arrays = Agent.load(tmp_path / "a.npz", clipped=False)

@@ -678,28 +678,51 @@ def test_pessimistic_needs_targets():
 
 # ---- the networks run only where the result can depend on them --------------------------
 
-def spread_agent(seed=0):
+def spread_agent(seed=0, critics=1):
     """A small agent, built deterministically, whose V = max_a Q spreads across the cut-off
     gamma^20 (rows with no trusted pair, rows with exactly one) and whose target networks
-    differ from the online ones. Layers 64 wide: BLAS rounds one row (gemv) otherwise."""
+    differ from the online ones (an ensemble's members differ by their initialisation).
+    Layers 64 wide: BLAS rounds one row (gemv) otherwise."""
     from gcplan import Agent, AgentConfig
 
     rng = np.random.default_rng(seed)
-    agent = Agent(4, 2, AgentConfig(hidden=(64, 64)), rng)
-    for net in (agent.Q.target, agent.R.target):
-        net.flat += rng.normal(0, 0.05, net.flat.shape).astype(np.float32)
-    for net in (agent.Q.online, agent.Q.target):
-        net.params[-1][...] += 0.65
+    agent = Agent(4, 2, AgentConfig(hidden=(64, 64), critics=critics), rng)
+    for td in agent.Qs + agent.Rs:
+        td.target.flat += rng.normal(0, 0.05, td.target.flat.shape).astype(np.float32)
+    for td in agent.Qs:  # the lowest of three members lies lower: a larger shift spreads it
+        for net in (td.online, td.target):
+            net.params[-1][...] += 0.65 if critics == 1 else 0.8
     W = (rng.standard_normal((50, 4)) * [1, 1, 0.2, 1]).astype(np.float32)
     return agent, W
 
 
+def test_pair_values_of_an_ensemble_are_its_members_lowest():
+    """With critics: a = pi_g, greedy on the members' mean Q; each of V, R, V', R' the
+    members' lowest value at a (V and V' then clipped to [0, gamma])."""
+    agent, W = spread_agent(critics=3)
+    pv = planner.pair_values(agent, W, W)
+    x = np.concatenate([np.repeat(W, len(W), axis=0), np.tile(W, (len(W), 1))], axis=1)
+    outs = {name: np.array([net(x) for net in nets]) for name, nets in (
+        ("V", [m.online for m in agent.Qs]), ("V_target", [m.target for m in agent.Qs]),
+        ("R", [m.online for m in agent.Rs]), ("R_target", [m.target for m in agent.Rs]))}
+    a = np.argmax(outs["V"].mean(axis=0), axis=1)
+    np.testing.assert_array_equal(pv["a"].ravel(), a)
+    assert np.any(a != np.argmax(outs["V"][0], axis=1))
+    rows = np.arange(len(a))
+    for name, out in outs.items():
+        want = out[:, rows, a].min(axis=0)
+        want = np.clip(want, 0, agent.cfg.gamma) if name.startswith("V") else want
+        np.testing.assert_allclose(pv[name].ravel(), want, rtol=1e-6, atol=1e-7, err_msg=name)
+        assert np.any(out[0, rows, a] > want + 1e-3)  # the min is not member 0's
+
+
+@pytest.mark.parametrize("critics", [1, 3])
 @pytest.mark.parametrize("chunk_pairs", [4096, 128, 7])
-def test_pair_values_with_trust_are_the_all_pairs_values_where_usable(chunk_pairs):
+def test_pair_values_with_trust_are_the_all_pairs_values_where_usable(chunk_pairs, critics):
     """pair_values(trust=t) marks usable = usable_pairs(V >= t); there a, V, R, V', R' are bit
     for bit those of all pairs (chunks of any size, one usable pair in a chunk included),
     elsewhere R, V', R' are NaN."""
-    agent, W = spread_agent()
+    agent, W = spread_agent(critics=critics)
     full = planner.pair_values(agent, W, W, chunk_pairs=chunk_pairs)
     t = agent.cfg.gamma ** 20
     part = planner.pair_values(agent, W, W, chunk_pairs=chunk_pairs, trust=t)
@@ -714,14 +737,16 @@ def test_pair_values_with_trust_are_the_all_pairs_values_where_usable(chunk_pair
         assert np.all(np.isnan(part[k][~usable]))
 
 
-def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs():
+@pytest.mark.parametrize("critics", [1, 3])
+def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs(critics):
     """Every planner variant of run.PLANNERS, with R, Q', R' run on the usable pairs only,
     pre-plans the same v and, on every state of an episode, picks the same action and
-    estimates the same value, bit for bit, as with every network on every pair."""
+    estimates the same value, bit for bit, as with every network on every pair (one
+    agent, and an ensemble of three)."""
     import gymnasium as gym
     from run import PLANNERS
 
-    agent, W = spread_agent()
+    agent, W = spread_agent(critics=critics)
     env = gym.make("CartPole-v1")
     delta = np.array([0.01, 0.1, 0.01, 0.15], np.float32)  # CartPole's scale, about
     for name in PLANNERS:

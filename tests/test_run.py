@@ -125,6 +125,13 @@ def test_run_seed_is_deterministic(tmp_path):
     assert first == second and len(first) > 0
 
 
+def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
+    """--critics 3: `planner` trains three members; the paper's setting and DQN keep one."""
+    s = replace(run.Experiment(), critics=3)
+    assert run.beyond_paper(s) and "planner_paper" in run.methods_of(s)
+    assert [run.make_config(s, m).critics for m in ("planner", "planner_paper", "dqn")] == [3, 1, 1]
+
+
 @pytest.mark.parametrize("args, message", [
     (["pendulum"], "unknown environment 'pendulum'; choose from cartpole, mountaincar or a "
                    "registered gymnasium id with a Box observation and Discrete actions (e.g. "
@@ -140,6 +147,7 @@ def test_run_seed_is_deterministic(tmp_path):
     (["cartpole", "--waypoints", "0"], "--waypoints must be positive"),
     (["cartpole", "--steps", "100", "--eval-every", "200"], "--eval-every (200) is larger than --steps (100)"),
     (["cartpole", "--steps", "ten"], "invalid int value"),
+    (["cartpole", "--critics", "0"], "--critics must be positive, got 0"),
     (["cartpole", "--out", "/proc/not-here"], "is not writable"),
 ])
 def test_bad_input_is_a_one_line_error(args, message):
