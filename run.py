@@ -1131,10 +1131,14 @@ def bench_training(quick, agent_path=None):
     loop = _timed(lambda: _train_steps(env, agent, buffer, delta, rng, steps), 2 if quick else 3)
     if agent_path:
         agent.save(agent_path, waypoints=buffer.sample_states(2000, rng))
+    ensemble = Agent(4, 2, replace(agent.cfg, critics=3), rng)  # --critics 3, the same batches
+    some = batches[:steps // 6]
+    upd3 = _timed(lambda: [ensemble.update(b) for b in some], 2 if quick else 3)
     out = {"network": "-".join(map(str, agent.cfg.hidden)),
            "updates_per_s": steps / upd[0], "updates_per_s_min": steps / upd[2],
            "updates_per_s_max": steps / upd[1], "steps_per_s": steps / loop[0],
-           "steps_per_s_min": steps / loop[2], "steps_per_s_max": steps / loop[1]}
+           "steps_per_s_min": steps / loop[2], "steps_per_s_max": steps / loop[1],
+           "updates_per_s_critics3": len(some) / upd3[0]}
     b = np.ones((400, 300), np.float32)
     for rows in (32, 4096):  # the update's widest layer, and the pre-plan's, on 1 thread
         a, repeat = np.ones((rows, 400), np.float32), 100 if rows == 32 else 1
@@ -1242,6 +1246,9 @@ def bench(quick, out_path="bench.json"):
              f"[{r['updates_per_s_min']:.0f}, {r['updates_per_s_max']:.0f}]"),
             ("training loop of Algorithm 1, 1 thread", f"{r['steps_per_s']:.0f} steps/s",
              f"{r['steps_per_s'] / r['updates_per_s']:.0%} of update rate"),
+            ("update with an ensemble of 3 critics (--critics 3), 1 thread",
+             f"{r['updates_per_s_critics3']:.0f} updates/s",
+             f"{r['updates_per_s'] / r['updates_per_s_critics3']:.2f}x the time of one critic's"),
             (f"sgemm 4096x400 @ 400x300, {cores} threads", f"{r['sgemm_gflops']:.0f} GFLOP/s", ""),
             ("sgemm 4096x400 @ 400x300, 1 thread", f"{r['sgemm_gflops_1thread_rows4096']:.0f} GFLOP/s",
              f"32x400 @ 400x300 (the update's): {r['sgemm_gflops_1thread_rows32']:.0f} GFLOP/s")]

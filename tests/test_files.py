@@ -505,7 +505,8 @@ def test_bench_quick_measures_consistently(tmp_path):
     out = tmp_path / "bench.json"
     assert run.bench(quick=True, out_path=str(out)) == 0
     r = json.loads(out.read_text())
-    keys = ["updates_per_s", "steps_per_s", "sgemm_gflops", "sgemm_gflops_1thread_rows32",
+    keys = ["updates_per_s", "steps_per_s", "updates_per_s_critics3", "sgemm_gflops",
+            "sgemm_gflops_1thread_rows32",
             "sgemm_gflops_1thread_rows4096", "dp_ms_per_iter_N200", "dp_iters_N200",
             "dp_paper_ms_per_iter_N200", "act_ms_N200", "act_ms_default_N200",
             "parallel_speedup", "blas", "cpu_stolen"]
