@@ -258,11 +258,12 @@ class Agent:
         discount = cfg.gamma * (1.0 - done.astype(np.float32))  # gamma (1 - d)
 
         q_out = _passes(self.Qs, x_both, B)
-        a_next = np.argmax(ensemble_mean([o[B:] if cfg.clipped else t for _, o, _, t in q_out]), axis=1)
+        next_q = [online[B:] if cfg.clipped else target for _, online, _, target in q_out]
+        a_next = np.argmax(ensemble_mean(next_q), axis=1)  # pi_g(s'): greedy on the mean
         losses = {"loss_q": self._td_loss(q_out, reward, discount, a, a_next)}
         if self.Rs:
             r_out = _passes(self.Rs, x_both, B)
-            q = ensemble_mean([o[:B] for _, o, _, _ in q_out])
+            q = ensemble_mean([online[:B] for _, online, _, _ in q_out])
             on_policy = (a == np.argmax(q, axis=1)).astype(np.float32)
             losses["loss_r"] = self._td_loss(r_out, batch["r"], discount, a, a_next, on_policy)
         if not all(np.isfinite(loss) for loss in losses.values()):
