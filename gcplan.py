@@ -173,7 +173,9 @@ def bootstrap(next_online, next_target, a_next, clipped):
 
 
 def _passes(members, x_both, B):
-    """Each member's (net, online output and cache on x_both, target output on the s' half)."""
+    """The forward passes of Algorithm 1's update step, for each member (a TDNet): (net,
+    its online outputs Q(s, ., g) and Q(s', ., g) on x_both with their cache, and its
+    target's Q'(s', ., g) on the s' half)."""
     return [(net, *net.online.forward(x_both), net.target(x_both[B:])) for net in members]
 
 
