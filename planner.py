@@ -30,7 +30,7 @@ def paper_iteration(R, V, R_target=None, V_target=None, tol=1e-6, max_iters=3000
     R_e, V_e = (R, V) if R_target is None else (np.minimum(R, R_target), np.minimum(V, V_target))
     rows, v = np.arange(len(R)), np.zeros(len(R))  # float64: float32 cannot resolve tol near 1/(1-gamma)
     for it in range(1, max_iters + 1):
-        j = np.argmax(R + V * v, axis=1)
+        j = _select((R, V, V), v)  # argmax_j R + V v[j], a block of rows at a time: in cache
         v_new = R_e[rows, j] + V_e[rows, j] * v[j]
         change, v = float(np.max(np.abs(v_new - v))), v_new
         if change <= tol:
@@ -159,9 +159,10 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
         if trust is not None:
             out["usable"][lo:hi] = usable_pairs(out["V"][lo:hi] >= trust)
             usable = out["usable"][lo:hi].ravel()
+        outputs = iter(_forward_rows([net for members in others.values() for net in members],
+                                     x, usable))
         for name, members in others.items():
-            out[name][lo:hi] = lowest(_forward_rows(net, x, usable)[pick, a]
-                                      for net in members).reshape(hi - lo, m)
+            out[name][lo:hi] = lowest(next(outputs)[pick, a] for _ in members).reshape(hi - lo, m)
     if targets:
         np.clip(out["V_target"], 0.0, gamma, out=out["V_target"])
     return out
@@ -594,21 +595,25 @@ def _nearest(pv):
     return np.argmax(pv["V"], axis=1)
 
 
-def _forward_rows(net, x, rows=None):
-    """net(x) on the rows where `rows` (boolean) holds, NaN elsewhere, bit for bit as net(x).
-    The hidden layers run on those rows alone; the last, narrow and cheap, on a batch of
-    the full shape with the rows in place: BLAS rounds a narrow product differently by
-    batch size and row position, and a single row (gemv) differently, too."""
+def _forward_rows(nets, x, rows=None):
+    """[net(x) for net in nets] on the rows where `rows` (boolean) holds, NaN elsewhere,
+    bit for bit as net(x). The hidden layers run on those rows alone; the last, narrow
+    and cheap, on a batch of the full shape with the rows in place: BLAS rounds a narrow
+    product differently by batch size and row position, and a single row (gemv)
+    differently, too. The nets share that batch (their last hidden layers are as wide)."""
     if rows is None or rows.all():
-        return net(x)
+        return [net(x) for net in nets]
     idx = np.flatnonzero(rows)
-    _, cache = net.forward(x[np.resize(idx, max(2, len(idx)))])
-    h = np.zeros((len(x), cache[-1].shape[1]), net.dtype)
-    h[idx] = cache[-1][:len(idx)]
-    y = h @ net.params[-2]
-    y += net.params[-1]
-    y[~rows] = np.nan
-    return y
+    x_rows = x[np.resize(idx, max(2, len(idx)))]
+    h = np.zeros((len(x), nets[0].sizes[-2]), nets[0].dtype)  # the rows outside stay 0
+    outputs = []
+    for net in nets:
+        h[idx] = net.forward(x_rows)[1][-1][:len(idx)]
+        y = h @ net.params[-2]
+        y += net.params[-1]
+        y[~rows] = np.nan
+        outputs.append(y)
+    return outputs
 
 
 def _check_matrix(name, M, shape=None, usable=None):

@@ -421,7 +421,15 @@ def test_large_matrices(solver, n):
             best = np.argmax(R + V * u[None, :], axis=1)
             u = np.minimum(R, Rt)[rows, best] + np.minimum(V, Vt)[rows, best] * u[best]
         v7 = solve_quiet(R, V, Rt, Vt, solver=solver, tol=0.0, max_iters=25)
-        np.testing.assert_allclose(v7, u, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(v7, u)  # a block of rows at a time: the same bits
+        v7_32 = solve_quiet(*(M.astype(np.float32) for M in (R, V, Rt, Vt)), solver=solver,
+                            tol=0.0, max_iters=25)  # float32 matrices, as pair_values gives
+        rows, u = np.arange(n), np.zeros(n)
+        R, V, Rt, Vt = (M.astype(np.float32) for M in (R, V, Rt, Vt))
+        for _ in range(25):
+            best = np.argmax(R + V * u[None, :], axis=1)
+            u = np.minimum(R, Rt)[rows, best] + np.minimum(V, Vt)[rows, best] * u[best]
+        np.testing.assert_array_equal(v7_32, u)
 
 
 def test_policy_solver_exact_tie_is_not_reported_as_nonconvergence():
