@@ -239,6 +239,12 @@ class Planner:
             pv = self.pairs(self.W, self.targets)
         else:
             pv = self._project({k: np.array(x) for k, x in preplanned.items()})
+            if "usable" in pv:  # made with a cut-off: are R, V', R' there wherever this one reads?
+                reads = True if self.trust is None else usable_pairs(pv["V"] >= self.trust)
+                if np.any(reads & ~pv["usable"]):
+                    raise ValueError("the pre-plan holds R, V' and R' only on the pairs of "
+                                     "another cut-off (pair_values' trust): this planner "
+                                     "would read pairs it lacks")
         # the edges the cleanup dropped, and how many
         self.removed = None if plan.cleanup is None else np.zeros((len(self.W),) * 2, bool)
         self.cleanups = 0

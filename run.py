@@ -240,14 +240,19 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     else:
         waypoints = buffer.sample_states(s.waypoints, rng)
     seeds = [int(x) for x in rng.integers(2**31, size=s.plan_episodes)]
-    t = time.perf_counter()
-    preplanned = pair_values(agent, waypoints, waypoints, targets=agent.cfg.clipped)
-    preplan_s = time.perf_counter() - t
     variants = {method: plan_config(s, method)}
     if method == "planner":  # every variant with --ablation; else the paper's planner, unless
         # the run shows it already, on the paper's agents (planner_paper)
         names = PLANNERS if s.ablation else ([] if beyond_paper(s) else ["paper"])
         variants.update({f"planner:{k}": PLANNERS[k] for k in names})
+    # One pre-plan for all variants; if they share one cut-off k_max, R, V' and R' only on
+    # the pairs that can be selected (pair_values' trust), as each variant's own would be.
+    cutoffs = {plan.max_segment for plan in variants.values()}
+    k_max = cutoffs.pop() if len(cutoffs) == 1 else None
+    t = time.perf_counter()
+    preplanned = pair_values(agent, waypoints, waypoints, targets=agent.cfg.clipped,
+                             trust=None if k_max is None else agent.cfg.gamma ** k_max)
+    preplan_s = time.perf_counter() - t
     results = {}
     for name, plan in variants.items():
         same = [k for k in results if variants[k] == plan]  # e.g. the default in --ablation

@@ -125,6 +125,65 @@ def test_run_seed_is_deterministic(tmp_path):
     assert first == second and len(first) > 0
 
 
+def test_the_shared_preplan_skips_the_pairs_no_variant_can_select(monkeypatch):
+    """The evaluation's one pre-plan runs R, Q', R' only on the pairs that can be selected
+    when every variant evaluated has the same cut-off (this project's default: only the
+    default planner), on every pair when one has none (the paper's training: the paper's
+    planner, too), and either way measures what the all-pairs pre-plan measures."""
+    from gcplan import goal_episode, goal_scale
+    from replay import ReplayBuffer
+
+    real, calls = run.pair_values, []
+
+    def evaluate(s, agent, buffer, delta, all_pairs):
+        def recorded(*args, trust=None, **kw):
+            out = real(*args, trust=None if all_pairs else trust, **kw)
+            calls.append((trust, out.get("usable")))
+            return out
+        monkeypatch.setattr(run, "pair_values", recorded)
+        results, _ = run.evaluate("planner", agent, buffer, gym.make("CartPole-v1"), delta, s,
+                                  np.random.default_rng(1))
+        return {name: {m: v for m, v in metrics.items() if m != "plan_seconds"}
+                for name, metrics in results.items()}
+
+    default = replace(run.Experiment(), **quick_settings())
+    paper_training = replace(default, goals="local", chain=False, random_goals=0.0)
+    for s, trust in ((default, 0.99 ** run.PLANNERS[default.planner].max_segment),
+                     (paper_training, None)):
+        env, rng = gym.make("CartPole-v1"), np.random.default_rng(0)
+        cfg = run.make_config(s, "planner")
+        agent, buffer = Agent(4, 2, cfg, rng), ReplayBuffer(10_000, 4)
+        delta = goal_scale(env, rng, cfg.delta_steps)
+        while len(buffer) < 2000:  # trained enough that some pairs are trusted, some not
+            goal_episode(env, agent, buffer, delta, rng)
+        calls.clear()
+        assert evaluate(s, agent, buffer, delta, False) == evaluate(s, agent, buffer, delta, True)
+        assert calls[0][0] == trust
+        if trust is not None:
+            assert 0.05 < calls[0][1].mean() < 0.95
+
+
+def test_a_planner_refuses_a_preplan_of_another_cut_off():
+    """A pre-plan made with the cut-off k_max = 3 serves a planner with that cut-off; one
+    that would read pairs it lacks (no cut-off, or the looser k_max = 20) is refused."""
+    from gcplan import AgentConfig
+    from planner import PlanConfig, pair_values, usable_pairs
+
+    rng = np.random.default_rng(0)
+    agent = Agent(4, 2, AgentConfig(hidden=(16, 16)), rng)
+    W = rng.standard_normal((20, 4)).astype(np.float32)
+    preplan = pair_values(agent, W, W)
+    preplan["V"] = rng.uniform(0.5, 0.99, (20, 20)).astype(np.float32)  # some pairs trusted
+    preplan["usable"] = usable = usable_pairs(preplan["V"] >= 0.99 ** 3)
+    for k in ("R", "V_target", "R_target"):
+        preplan[k][~usable] = np.nan
+    assert 0 < usable.mean() < 1
+    Planner(agent, W, (1.0, 1.0), PlanConfig(bounds=True, max_segment=3), preplanned=preplan)
+    for plan in (PlanConfig(), PlanConfig(bounds=True, max_segment=20)):
+        with pytest.raises(ValueError, match="another cut-off"):
+            Planner(agent, W, (1.0, 1.0), plan, preplanned=preplan)
+
+
 def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
     """--critics 3: `planner` trains three members; the paper's setting and DQN keep one."""
     s = replace(run.Experiment(), critics=3)
