@@ -159,10 +159,10 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
         if trust is not None:
             out["usable"][lo:hi] = usable_pairs(out["V"][lo:hi] >= trust)
             usable = out["usable"][lo:hi].ravel()
-        outputs = iter(_forward_rows([net for members in others.values() for net in members],
-                                     x, usable))
-        for name, members in others.items():
-            out[name][lo:hi] = lowest(next(outputs)[pick, a] for _ in members).reshape(hi - lo, m)
+        outputs = _forward_rows([net for members in others.values() for net in members], x, usable)
+        for name, members in others.items():  # each name's members, in the order given
+            part, outputs = outputs[:len(members)], outputs[len(members):]
+            out[name][lo:hi] = lowest(y[pick, a] for y in part).reshape(hi - lo, m)
     if targets:
         np.clip(out["V_target"], 0.0, gamma, out=out["V_target"])
     return out
@@ -208,9 +208,10 @@ class Planner:
     `max_segment` k_max (trust only pairs with V >= gamma^k_max) and `pessimistic` (the
     online and target networks as an ensemble of two, aggregated by the min, in
     pre-planning and acting; see `solve`). `preplanned` may give
-    `pair_values(agent, W, W)` already computed (with targets), so that several variants
-    share one pre-plan. With a cut-off, R, R' and Q' run only on the pairs that can be
-    selected (`pair_values`' `trust`), in the pre-plan and in acting. `cleanup` removes,
+    `pair_values(agent, W, W)` already computed (with targets; with `trust`, it must hold
+    every pair this planner reads), so that several variants share one pre-plan. With a
+    cut-off, R, R' and Q' run only on the pairs that can be selected (`pair_values`'
+    `trust`), in the pre-plan and in acting. `cleanup` removes,
     while acting, the edges that fail (`_clean_up`); it needs `delta`, the reach test's
     scale (`gcplan.reached`).
     """
