@@ -197,6 +197,11 @@ class PlanConfig:
             raise ValueError("commit needs cleanup, the multiple m of the predicted steps that "
                              "a waypoint is followed for")
 
+    def trust(self, gamma):
+        """The cut-off on V_{s'}(s) of a trusted pair, gamma^k_max (None without k_max:
+        every pair is trusted, as in the paper)."""
+        return None if self.max_segment is None else gamma ** self.max_segment
+
 
 class Planner:
     """Algorithm 2: pre-plan over the waypoints W, then act by re-planning at every step.
@@ -231,7 +236,7 @@ class Planner:
                              "not the standard-RL baseline")
         self.reward_range = reward_range if plan.bounds else None
         self.W = self._states("waypoints", waypoints)
-        self.trust = None if plan.max_segment is None else self.gamma ** plan.max_segment
+        self.trust = plan.trust(self.gamma)
         self.all_pairs = all_pairs
         if plan.cleanup is not None and delta is None:
             raise ValueError("the cleanup needs delta, the scale of the reach test")

@@ -247,11 +247,10 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
         variants.update({f"planner:{k}": PLANNERS[k] for k in names})
     # One pre-plan for all variants; if they share one cut-off k_max, R, V' and R' only on
     # the pairs that can be selected (pair_values' trust), as each variant's own would be.
-    cutoffs = {plan.max_segment for plan in variants.values()}
-    k_max = cutoffs.pop() if len(cutoffs) == 1 else None
+    trusts = {plan.trust(agent.cfg.gamma) for plan in variants.values()}
     t = time.perf_counter()
     preplanned = pair_values(agent, waypoints, waypoints, targets=agent.cfg.clipped,
-                             trust=None if k_max is None else agent.cfg.gamma ** k_max)
+                             trust=trusts.pop() if len(trusts) == 1 else None)
     preplan_s = time.perf_counter() - t
     results = {}
     for name, plan in variants.items():
@@ -1193,7 +1192,7 @@ def bench_planning(quick, agent_path):
     n = sizes_n[-2] if not quick else sizes_n[-1]  # N = 1000 (200 with --quick)
     W = states[:n]
     default = PLANNERS[Experiment.planner]
-    trust = agent.cfg.gamma ** default.max_segment
+    trust = default.trust(agent.cfg.gamma)
     own = _timed(lambda: pair_values(agent, W, W, trust=trust), 1 if quick else 3)
     usable = pair_values(agent, W, W, trust=trust)["usable"]
     out.update({f"preplan_default_s_N{n}": own[0], f"preplan_default_usable_N{n}": float(usable.mean())})
