@@ -128,8 +128,9 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
     With `trust` (a threshold on V, gamma^k_max), only the pairs that can be selected are
     worth R, V' and R': Q runs on every pair, the other networks only on
     usable = `usable_pairs`(V >= trust), returned as "usable"; elsewhere R, V' and R' are
-    NaN, so that nothing can read them unnoticed. On the usable pairs every value is bit
-    for bit the one without `trust`.
+    NaN, so that nothing can read them unnoticed. On the usable pairs a and V are bit for
+    bit those without `trust`, and R, V', R' equal them within float32 rounding
+    (`_forward_rows`).
     """
     S, G = np.asarray(S, np.float32), np.asarray(G, np.float32)
     n, m = len(S), len(G)
@@ -608,11 +609,14 @@ def _nearest(pv):
 
 
 def _forward_rows(nets, x, rows=None):
-    """[net(x) for net in nets] on the rows where `rows` (boolean) holds, NaN elsewhere,
-    bit for bit as net(x). The hidden layers run on those rows alone; the last, narrow
-    and cheap, on a batch of the full shape with the rows in place: BLAS rounds a narrow
-    product differently by batch size and row position, and a single row (gemv)
-    differently, too. The nets share that batch (their last hidden layers are as wide)."""
+    """[net(x) for net in nets] on the rows where `rows` (boolean) holds, NaN elsewhere.
+    The hidden layers run on those rows alone; the last, narrow and cheap, on a batch of
+    the full shape with the rows in place, which some kernels need to round it as net(x)
+    does (a narrow product, or a single row, is rounded by batch size and row position).
+    The result is net(x) within float32 rounding on every kernel, and bit for bit on
+    those whose wide products round alike whatever the number of rows (not the FMA
+    kernels, e.g. OpenBLAS's Haswell). The nets share that batch (their last hidden
+    layers are as wide)."""
     if rows is None or rows.all():
         return [net(x) for net in nets]
     idx = np.flatnonzero(rows)

@@ -19,6 +19,7 @@ One method of one seed is one call `run_method(spec) -> rows`: a job, run on loc
 processes (--jobs) or on a Dask cluster (--scheduler ADDRESS, `pip install distributed`).
 """
 import argparse
+import ctypes
 import csv
 import glob
 import io
@@ -743,7 +744,59 @@ class Progress:
 def _versions():
     return {"python": platform.python_version(), "numpy": np.__version__,
             "gymnasium": gym.__version__, "matplotlib": version("matplotlib"),
-            "platform": platform.platform()}
+            "platform": platform.platform(), **machine()}
+
+
+def machine():
+    """The CPU and the BLAS kernel that made a result: the same seed gives the same numbers
+    only on the same kernel (an FMA kernel rounds a product differently from another)."""
+    cpu, flags = platform.processor() or "unknown", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = dict((k.strip(), v.strip()) for k, v in
+                        (line.split(":", 1) for line in f.read().split("\n\n")[0].splitlines()
+                         if ":" in line))
+        cpu, flags = info.get("model name", cpu), set(info.get("flags", "").split())
+    except (OSError, ValueError):
+        pass
+    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2" if flags else "unknown"
+    return {"cpu": f"{cpu} ({isa})", "blas_kernel": blas_kernel()}
+
+
+def blas_kernel():
+    """OpenBLAS's kernel for this CPU (OPENBLAS_CORETYPE picks another), read from the
+    library NumPy loaded; "unknown" for another BLAS."""
+    corename = _openblas("get_corename")
+    if corename is None:
+        return "unknown"
+    corename.restype = ctypes.c_char_p
+    return f"OpenBLAS {corename().decode()}"
+
+
+def set_blas_threads(n):
+    """The BLAS threads of this process from now on (OpenBLAS; others keep theirs). A job
+    sets its own: a product is summed differently with another number of threads."""
+    set_threads = _openblas("set_num_threads")
+    if set_threads is not None:
+        set_threads(int(n))
+
+
+def _openblas(function):
+    """The OpenBLAS function of that name in the library NumPy loaded (its builds prefix
+    and suffix the names), or None."""
+    try:
+        with open("/proc/self/maps") as f:
+            libs = sorted({line.split()[-1] for line in f if "openblas" in line.lower()})
+    except OSError:
+        libs = []
+    for path in libs:
+        for name in (f"scipy_openblas_{function}64_", f"scipy_openblas_{function}",
+                     f"openblas_{function}64_", f"openblas_{function}"):
+            try:
+                return getattr(ctypes.CDLL(path), name)
+            except (OSError, AttributeError):
+                continue
+    return None
 
 
 def _set_blas_threads(n):
@@ -834,6 +887,7 @@ def run_job(spec):
             _write_atomic(progress_path, json.dumps(message))
 
     _job.report = report
+    set_blas_threads(spec.get("blas_threads", 1))
     try:
         run_method(spec)
     except _Stopped:
@@ -863,10 +917,13 @@ def run_experiment(s, out, scheduler=None):
     drawn from whatever was measured, also after an interruption or failed jobs. Returns
     the exit code: 128 + the signal if interrupted, 1 if a job failed, else 0."""
     methods = methods_of(s)
-    tasks = [{"settings": asdict(s), "seed": seed, "method": m, "out": out}
-             for m in sorted(methods, key=lambda m: m == "dqn") for seed in s.seeds]
-    jobs = min(s.jobs or os.cpu_count() or 1, len(tasks))
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    order = [(seed, m) for m in sorted(methods, key=lambda m: m == "dqn") for seed in s.seeds]
+    jobs = min(s.jobs or os.cpu_count() or 1, len(order))
+    # BLAS threads per job: the cores shared among the local jobs; 1 on a cluster, whose
+    # worker runs several jobs at once. The job sets them itself (`run_job`).
+    threads = 1 if scheduler else max(1, (os.cpu_count() or 1) // jobs)
+    tasks = [{"settings": asdict(s), "seed": seed, "method": m, "out": out, "blas_threads": threads}
+             for seed, m in order]
     stopped = []  # the signals received: the run ends as an interruption, keeping its rows
     signals = [signal.SIGINT, signal.SIGTERM] + (  # SIGINT also where a shell had it ignored
         [signal.SIGHUP] if signal.getsignal(signal.SIGHUP) != signal.SIG_IGN else [])  # nohup
@@ -876,7 +933,7 @@ def run_experiment(s, out, scheduler=None):
         with make_executor(jobs, scheduler, threads) as pool:
             config = {"settings": asdict(s), "seeds": list(s.seeds), "scheduler": scheduler,
                       "jobs": None if scheduler else jobs,
-                      "blas_threads": None if scheduler else threads,
+                      "blas_threads": threads,
                       "gcplan.AgentConfig": {m: asdict(make_config(s, m)) for m in methods},
                       "planner.PlanConfig": {m: asdict(plan_config(s, m)) for m in methods
                                              if m != "dqn"},
@@ -903,6 +960,7 @@ def _run_jobs(tasks, out, pool, stopped):
     with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
         writer = csv.DictWriter(f, ["seed", "method", "step", "metric", "value"])
         writer.writeheader()
+        f.flush()  # the header marks the jobs as submitted
 
         def collect(show=True):  # what the jobs have written since the last call
             for key in keys:

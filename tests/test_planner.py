@@ -24,6 +24,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import tabular as T  # noqa: E402
 
 import planner  # noqa: E402
+from rounding import forward_error_bound, same_shape_forward_rows  # noqa: E402
 
 TOL = 1e-10  # tight tolerance for comparisons with exact tabular values
 
@@ -724,12 +725,37 @@ def test_pair_values_of_an_ensemble_are_its_members_lowest():
         assert np.any(out[0, rows, a] > want + 1e-3)  # the min is not member 0's
 
 
+def pair_inputs(S, G):
+    """The rows concat(s_i, g_j) of pair_values, pair (i, j) at row i len(G) + j."""
+    return np.concatenate([np.repeat(S, len(G), axis=0), np.tile(G, (len(S), 1))], axis=1)
+
+
+@settings(max_examples=30, **SETTINGS)
+@given(data=st.data(), critics=st.sampled_from([1, 3]), n=st.integers(1, 300))
+def test_forward_rows_is_the_network_within_float32_rounding(data, critics, n):
+    """_forward_rows(nets, x, rows) is net(x) on the rows, within twice the bound of
+    float32 rounding in any summation order (tests/rounding.py: the gathered rows go
+    through BLAS in another shape, which some kernels round differently), and NaN
+    elsewhere; any rows, none and a single one included."""
+    agent, W = spread_agent(critics=critics)
+    x = pair_inputs(W[:n // 50 + 1], W)[:n]
+    rows = np.array(data.draw(hnp.arrays(bool, len(x))))
+    nets = [m.online for m in agent.Rs] + [m.target for m in agent.Qs]
+    for net, got in zip(nets, planner._forward_rows(nets, x, rows)):
+        want, bound = net(x), 2 * forward_error_bound(net, x)
+        assert np.all(np.isnan(got[~rows]))
+        assert np.all(np.abs(got[rows] - want[rows]) <= bound[rows])
+
+
 @pytest.mark.parametrize("critics", [1, 3])
 @pytest.mark.parametrize("chunk_pairs", [4096, 128, 7])
 def test_pair_values_with_trust_are_the_all_pairs_values_where_usable(chunk_pairs, critics):
-    """pair_values(trust=t) marks usable = usable_pairs(V >= t); there a, V, R, V', R' are bit
-    for bit those of all pairs (chunks of any size, one usable pair in a chunk included),
-    elsewhere R, V', R' are NaN."""
+    """pair_values(trust=t) marks usable = usable_pairs(V >= t); there a, V (from Q, run on
+    every pair in both: the same arrays) are bit for bit those of all pairs, and R, V', R'
+    (run on the usable rows alone) agree within float32 rounding: the members' largest
+    bound of tests/rounding.py at the pair's action (the min over members, the clip and
+    the bounds' projection are 1-Lipschitz). Elsewhere R, V', R' are NaN. Chunks of any
+    size, one usable pair in a chunk included."""
     agent, W = spread_agent(critics=critics)
     full = planner.pair_values(agent, W, W, chunk_pairs=chunk_pairs)
     t = agent.cfg.gamma ** 20
@@ -740,20 +766,27 @@ def test_pair_values_with_trust_are_the_all_pairs_values_where_usable(chunk_pair
     assert usable.mean() < 0.7 and np.any(trusted == 0) and np.any(trusted == 1)
     for k in ("a", "V"):
         np.testing.assert_array_equal(part[k], full[k])
-    for k in ("R", "V_target", "R_target"):
-        np.testing.assert_array_equal(part[k][usable], full[k][usable])
+    x, a = pair_inputs(W, W), full["a"].ravel()
+    for k, nets in (("R", [m.online for m in agent.Rs]), ("V_target", [m.target for m in agent.Qs]),
+                    ("R_target", [m.target for m in agent.Rs])):
+        bound = np.max([2 * forward_error_bound(net, x)[np.arange(len(a)), a] for net in nets], axis=0)
+        err = np.abs(part[k] - full[k])[usable]
+        assert np.all(err <= bound.reshape(usable.shape)[usable]), k
         assert np.all(np.isnan(part[k][~usable]))
 
 
 @pytest.mark.parametrize("critics", [1, 3])
-def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs(critics):
+def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs(critics, monkeypatch):
     """Every planner variant of run.PLANNERS, with R, Q', R' run on the usable pairs only,
     pre-plans the same v and, on every state of an episode, picks the same action and
     estimates the same value, bit for bit, as with every network on every pair (one
-    agent, and an ensemble of three)."""
+    agent, and an ensemble of three). The arithmetic is the all-pairs one in both
+    (`same_shape_forward_rows`), so this checks the logic: which pairs are computed,
+    trusted and read; the rounding of the gathered rows is the test above's."""
     import gymnasium as gym
     from run import PLANNERS
 
+    monkeypatch.setattr(planner, "_forward_rows", same_shape_forward_rows)
     agent, W = spread_agent(critics=critics)
     env = gym.make("CartPole-v1")
     delta = np.array([0.01, 0.1, 0.01, 0.15], np.float32)  # CartPole's scale, about
