@@ -307,7 +307,7 @@ class Planner:
         kth = np.partition(V, -k, axis=1)[:, [-k]]  # the k-th largest V of each row
         return usable & (V >= kth)
 
-    def _next_waypoint(self, s, evaluate=False):
+    def next_waypoint(self, s, evaluate=False):
         """Algorithm 2's s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the trusted
         waypoints (the selecting backups of `backups`); returns its index, its value (the
         evaluating backup at it) and the pair values of s. The target networks run only
@@ -326,7 +326,7 @@ class Planner:
         if self.plan.commit and self._following(s):
             self._step += 1
             return self.agent.act(s, self.W[self._commit[0]])
-        j, _, pv = self._next_waypoint(s)
+        j, _, pv = self.next_waypoint(s)
         if self.plan.cleanup is not None:
             j, pv = self._clean_up(s, j, pv)
         return int(pv["a"][0, j])
@@ -372,7 +372,7 @@ class Planner:
                 self.removed[commit[1], commit[0]] = True
                 self.cleanups += 1
                 self._solve(self._preplan)
-                j, _, pv = self._next_waypoint(s)
+                j, _, pv = self.next_waypoint(s)
             pursued = False
         if not pursued:
             V = float(pv["V"][0, j])
@@ -384,7 +384,7 @@ class Planner:
         """The planner's estimate V(s) of the external discounted return from s: one
         backup of the pre-planned values, evaluated as in pre-planning (Eq. 3, Eq. 7 or
         the pessimistic backup)."""
-        return self._next_waypoint(s, evaluate=True)[1]
+        return self.next_waypoint(s, evaluate=True)[1]
 
 
 def plan_episode(env, planner, seed):

@@ -50,6 +50,7 @@ import numpy as np
 
 from gcplan import (CALIBRATION_K, Agent, AgentConfig, distance_calibration, dqn_episode,
                     dqn_evaluate, gc_evaluate, goal_episode, goal_scale, reached, sample_goal)
+from exact import decomposition
 from mlp import atomic_write
 from planner import PlanConfig, Planner, pair_values, plan_episode
 from replay import ReplayBuffer, farthest_points
@@ -87,6 +88,7 @@ class Experiment:
     spread: int = 0              # `planner`'s W by farthest-point sampling from this many states
     critics: int = 1             # `planner`'s ensemble of independent (Q, R) pairs (SoRB: 3)
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
+    exact: bool = False          # MountainCar: the planner's decomposition against exact values
 
 
 # What `planner` trains with beyond the paper: the configuration measured best on CartPole
@@ -265,6 +267,10 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     results[method].update(gc_return=gc_true, gc_value_true=gc_true, gc_value_est=gc_est,
                            train_terminations=terminations,
                            **distance_calibration(agent, buffer, np.random.default_rng(rng.integers(2**63))))
+    if s.exact:  # beyond the paper: which part of Algorithm 2 fails, against exact values
+        results[method].update(decomposition(agent, variants[method], waypoints, buffer.reward_range(),
+                                             preplanned, env, seeds, delta,
+                                             np.random.default_rng(rng.integers(2**63))))
     return results, waypoints
 
 
@@ -646,6 +652,9 @@ def parse_settings(argv):
                    "from this many buffer states (0: uniform, the paper)")
     p.add_argument("--critics", type=int, help="`planner`'s ensemble size: independent (Q, R) "
                    "pairs, read by their lowest value (the paper: 1)")
+    p.add_argument("--exact", action="store_true", default=None,
+                   help="MountainCar: at every evaluation, the planner's decomposition against "
+                        "exact distances (exact.py; about a minute per evaluation)")
     p.add_argument("--paper", action="store_true",
                    help="the paper's setting alone: its goals, HER window and planner")
     p.add_argument("--quick", action="store_true", help="a tiny run of the same code path")
@@ -669,6 +678,8 @@ def parse_settings(argv):
     if s.her_window < 0 or s.spread < 0 or not 0 <= s.random_goals <= 1:
         raise SystemExit(_fail("--her-window and --spread must not be negative, "
                                "--random-goals must lie in [0, 1]"))
+    if s.exact and ENVS[s.env] != "MountainCar-v0":
+        raise SystemExit(_fail(f"--exact needs MountainCar (its exact references), not {ENVS[s.env]}"))
     if s.critics < 1:
         raise SystemExit(_fail(f"--critics must be positive, got {s.critics}"))
     if s.jobs < 0:

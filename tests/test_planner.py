@@ -980,7 +980,7 @@ def test_cleanup_removes_a_pursued_edge_at_its_deadline_and_resolves(seed, state
         log = stuck(p, s, 60)
     first = log[0][0]
     deadline = int(np.ceil(m * np.log(pv["V"][0, first]) / np.log(agent.cfg.gamma)))
-    assert first == plain._next_waypoint(s)[0]
+    assert first == plain.next_waypoint(s)[0]
     if deadline >= 60:
         assert p.cleanups == 0
         return

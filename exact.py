@@ -1,0 +1,407 @@
+"""Exact references for MountainCar-v0: diagnostics of Sec. 4's MountainCar experiment.
+
+MountainCar is deterministic and 2-D with known dynamics, so the quantities the agent
+learns can be computed: the step distance d*(s, g) (the fewest steps T >= 1 after which
+the reach test of g passes), V*_g(s) = gamma^{d*}, R*_g(s) = -(1 - gamma^{d*}) / (1 - gamma)
+(reward -1 per step), the exact goal-reaching controller and the optimal return. They
+decompose why waypoint planning fails there (the networks? the waypoints? the DP?);
+the agent never uses them.
+
+The dynamics are the environment's own step in float64 (`mountaincar_step`, bit for bit
+env.step). Distances are exact on a grid MDP (`Grid`): (x, v) cut into cells of at most
+`fraction` (default 1/3) of the reach radius delta_i per component, a cell's successor
+under action a the cell of the exact step from its centre; cell edges lie on x = goal_position
+and v = goal_velocity, so a cell is terminal (the flag) exactly when its states are.
+From a continuous state the first step is exact, d*(s, g) = 1 + min_a D_g(cell(f(s, a))),
+D_g the grid's steps-to-go (0 in g's ball) by backward breadth-first search.
+
+Exact on the grid MDP, d* is a discretisation of the true distance: its error against
+the simulator (`discretisation_error`, `flag_error`) grows with d*, since the search
+picks the paths that gain most from the rounding to cell centres (optimistic on long
+pairs). The controller's realised return is a true one: a lower bound on the optimum.
+"""
+from dataclasses import replace
+
+import numpy as np
+
+from gcplan import reached
+from planner import Planner, backups, plan_step, plan_episode
+
+UNREACHABLE = 255  # D beyond the horizon (distances are uint8; horizon <= 254)
+
+
+def mountaincar_step(states, actions, env):
+    """The exact step f(s, a) of MountainCarEnv on rows (x, v), in float64, as env.step
+    orders its operations; returns (next states (n, 2), terminated (n,))."""
+    e, s = getattr(env, "unwrapped", env), np.asarray(states, np.float64)
+    x = s[:, 0]
+    v = s[:, 1] + ((np.asarray(actions) - 1) * e.force + np.cos(3 * x) * (-e.gravity))
+    v = np.clip(v, -e.max_speed, e.max_speed)
+    x = np.clip(x + v, e.min_position, e.max_position)
+    v = np.where((x == e.min_position) & (v < 0), 0.0, v)
+    return np.stack([x, v], 1), (x >= e.goal_position) & (v >= e.goal_velocity)
+
+
+def is_terminal(states, env):
+    """1[x >= goal_position and v >= goal_velocity]: the flag, where the episode ends."""
+    e, s = getattr(env, "unwrapped", env), np.asarray(states, np.float64)
+    return (s[..., 0] >= e.goal_position) & (s[..., 1] >= e.goal_velocity)
+
+
+class Grid:
+    """The grid MDP: cells (ix, iv) -> ix * nv + iv of widths h <= fraction * delta, their
+    centres, the successor table `next` (n_cells, 3) with terminal cells absorbing, its
+    reverse as predecessor lists (`pred`, `ptr`), and `flag`, D to the terminal set."""
+
+    def __init__(self, env, delta, fraction=1 / 3):
+        e = self.env = getattr(env, "unwrapped", env)
+        delta = np.asarray(delta, np.float64)
+        spans = np.array([[e.goal_position - e.min_position, e.max_position - e.goal_position],
+                          [e.goal_velocity + e.max_speed, e.max_speed - e.goal_velocity]])
+        k = np.ceil(spans[:, 1] / (fraction * delta))  # cells on the flag's side of an edge
+        self.h = spans[:, 1] / k
+        self.origin = np.array([e.goal_position, e.goal_velocity])  # the edge (0.5, 0)
+        self.below = np.round(spans[:, 0] / self.h).astype(int)
+        self.shape = tuple(int(n) for n in self.below + k.astype(int))
+        n = int(np.prod(self.shape))
+        ix, iv = np.divmod(np.arange(n), self.shape[1])
+        self.centres = self.origin + (np.stack([ix, iv], 1) - self.below + 0.5) * self.h
+        self.terminal = (ix >= self.below[0]) & (iv >= self.below[1])
+        nxt = _next_cells(self, self.centres)
+        self.next = np.where(self.terminal[:, None], np.arange(n)[:, None], nxt).astype(np.int32)
+        self.n_cells, (a0, a1, a2) = n, self.next.T
+        once = np.stack([np.ones(n, bool), a1 != a0, (a2 != a0) & (a2 != a1)], 1)
+        keep = (once & ~self.terminal[:, None]).ravel()  # a terminal cell is nobody's predecessor
+        src, tgt = np.repeat(np.arange(n, dtype=np.int32), 3)[keep], self.next.ravel()[keep]
+        self.pred = src[np.argsort(tgt, kind="stable")]  # each edge once, by its target
+        self.ptr = np.r_[0, np.cumsum(np.bincount(tgt, minlength=n))].astype(np.int32)
+        self.flag = _bfs(self, np.flatnonzero(self.terminal), UNREACHABLE - 1)
+
+    def index(self, states):
+        """(ix, iv) of each state (x, v), unclipped, by its offset from the edge
+        (goal_position, goal_velocity): the signs of x - 0.5 and v decide the flag exactly."""
+        offset = (np.asarray(states, np.float64) - self.origin) / self.h
+        return self.below + np.floor(offset).astype(int)
+
+    def cell(self, states):
+        """The cell ix * nv + iv of each state (x, v)."""
+        i = np.clip(self.index(states), 0, np.array(self.shape) - 1)
+        return i[..., 0] * self.shape[1] + i[..., 1]
+
+
+def ball_cells(grid, g, delta):
+    """The target cells of goal g: those whose centre passes gcplan.reached(centre, g,
+    delta); for a terminal g (a flag waypoint) only the terminal ones among them."""
+    g, delta = np.asarray(g, np.float64), np.asarray(delta, np.float64)
+    i0 = np.maximum(grid.index(g - delta), 0)
+    i1 = np.minimum(grid.index(g + delta), np.array(grid.shape) - 1)
+    ix, iv = np.meshgrid(np.arange(i0[0], i1[0] + 1), np.arange(i0[1], i1[1] + 1), indexing="ij")
+    cells = (ix * grid.shape[1] + iv).ravel()
+    inside = np.sum(np.square((grid.centres[cells] - g) / delta), -1) <= 1.0
+    if is_terminal(g, grid.env):
+        inside &= grid.terminal[cells]
+    return cells[inside]
+
+
+def _bfs(grid, targets, horizon):
+    """D(c) = min{t >= 0: some t-step grid path from c ends in `targets`}, a path never
+    leaving a terminal cell (absorbing, nobody's predecessor); UNREACHABLE beyond `horizon`.
+    Backward breadth-first search on the predecessor lists, one level per step."""
+    if not 0 <= horizon < UNREACHABLE:
+        raise ValueError(f"horizon must lie in [0, {UNREACHABLE - 1}], got {horizon}")
+    D = np.full(grid.n_cells, UNREACHABLE, np.uint8)
+    frontier = np.asarray(targets, np.int32)
+    D[frontier] = 0
+    mark = np.empty(grid.n_cells, np.int32)
+    for level in range(1, horizon + 1):
+        starts = grid.ptr[frontier]
+        counts = grid.ptr[frontier + 1] - starts
+        ends = np.cumsum(counts)
+        if len(ends) == 0 or ends[-1] == 0:
+            break
+        idx = np.arange(ends[-1], dtype=np.int32) + np.repeat(starts - (ends - counts), counts)
+        p = grid.pred[idx]  # the predecessors of the frontier, with repeats
+        p = p[D[p] == UNREACHABLE]
+        D[p] = level
+        order = np.arange(len(p), dtype=np.int32)
+        mark[p] = order  # the last write of each cell wins: p without its duplicates
+        frontier = p[mark[p] == order]
+    return D
+
+
+def distances(grid, goals, delta, horizon=200):
+    """D_g(c) for each goal g (rows) and cell c: the exact steps-to-go on the grid into g's
+    ball (`ball_cells`: for a flag waypoint, the flag region near it), 0 inside it,
+    UNREACHABLE beyond `horizon`. uint8 (len(goals), n_cells). d*(s, g) = 1 + min_a
+    D_g(cell(f(s, a))) (`exact_action`); `grid.flag` is the same for the whole flag."""
+    return np.stack([_bfs(grid, ball_cells(grid, g, delta), horizon) for g in np.atleast_2d(goals)])
+
+
+def _next_cells(grid, S):
+    S = np.asarray(S, np.float64).reshape(-1, 2)
+    return np.stack([grid.cell(mountaincar_step(S, np.full(len(S), a), grid.env)[0])
+                     for a in range(3)], 1)
+
+
+def exact_action(grid, tables, S, rows=None):
+    """The exact goal-reaching controller: a(s) = argmin_a D_g(cell(f(s, a))) with the exact
+    continuous step f (ties: the lowest a), and d*(s, g) = 1 + that minimum (> the
+    horizon: unreachable). `tables`: one D_g (n_cells,) for every s, or several, row
+    `rows[i]` for S[i] (default row i). Returns (actions, d*) as int64 arrays."""
+    C, tables = _next_cells(grid, S), np.asarray(tables)
+    if tables.ndim == 1:
+        D = tables[C]
+    else:
+        D = tables[(np.arange(len(C)) if rows is None else np.asarray(rows))[:, None], C]
+    a = np.argmin(D, 1)
+    return a, 1 + D[np.arange(len(C)), a].astype(np.int64)
+
+
+def exact_pair_values(grid, S, G, delta, gamma, horizon=200, chunk=64):
+    """Algorithm 2's pre-plan made exact, shaped as planner.pair_values (len(S), len(G)):
+    d = d*(S_i, G_j) (int16), V = V*_{G_j}(S_i) = gamma^d in [0, gamma], R = R*_{G_j}(S_i)
+    = -(1 - gamma^d) / (1 - gamma), a the exact controller's action; "V_target", "R_target"
+    the same values. A pair unreachable within `horizon` has V = 0 and R = -1 / (1 - gamma),
+    planner.reward_bounds' lower bound at V = 0 for rewards -1 (the limit d -> inf).
+
+    Terminal waypoints (`flag_states`, or a buffer's terminal s'), Lemma 1 with nothing
+    after termination: a terminal S_i's row is absorbing with value 0 (V = R = 0, so the
+    DP gives v(w) = 0), and reaching a terminal G_j means entering the flag region of its
+    ball (`ball_cells`), so that R + V v(w) is exactly the return of ending the episode
+    there. Those rows lie outside reward_bounds (no step is taken): plan with
+    PlanConfig(bounds=False), or the projection would clip their R = 0 to -1.
+    Goals go through the search `chunk` at a time (memory ~ chunk x n_cells bytes)."""
+    G = np.asarray(G, np.float64).reshape(-1, 2)
+    parts = [table_pair_values(grid, distances(grid, G[lo:lo + chunk], delta, horizon), S, gamma,
+                               horizon) for lo in range(0, len(G), chunk)]
+    return {k: np.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
+
+
+def table_pair_values(grid, tables, S, gamma, horizon=200):
+    """exact_pair_values of the states S against the goals whose tables D_g (`distances`,
+    one row per goal) are given."""
+    S = np.asarray(S, np.float64).reshape(-1, 2)
+    D = np.asarray(tables)[:, _next_cells(grid, S)]  # (goals, states, actions)
+    best = np.argmin(D, 2)
+    a = best.T.astype(np.int64)
+    d = 1 + np.take_along_axis(D, best[..., None], 2)[..., 0].T.astype(np.int16)
+    hit = d <= horizon
+    V = np.where(hit, float(gamma) ** d, 0.0)
+    R = np.where(hit, -(1 - V) / (1 - gamma), -1 / (1 - gamma))
+    end = is_terminal(S, grid.env)
+    V[end], R[end], a[end] = 0.0, 0.0, 0
+    V, R = V.astype(np.float32), R.astype(np.float32)
+    return {"a": a, "V": V, "R": R, "V_target": V.copy(), "R_target": R.copy(), "d": d}
+
+
+def flag_states(grid, n=None, rng=None):
+    """Terminal waypoints: centres (float32) of the flag cells that a non-terminal cell steps
+    into, all of them or `n` drawn without replacement. Add them to W; `exact_pair_values`
+    gives their rows value 0 and the distance into them as the distance to their flag cells."""
+    entry = np.flatnonzero(grid.terminal & (grid.ptr[1:] > grid.ptr[:-1]))
+    if n is not None and n < len(entry):
+        entry = np.sort(rng.choice(entry, n, replace=False))
+    return grid.centres[entry].astype(np.float32)
+
+
+def reset_states(n=2001):
+    """A sweep of MountainCar's reset distribution: x0 evenly over [-0.6, -0.4], v0 = 0."""
+    return np.stack([np.linspace(-0.6, -0.4, n), np.zeros(n)], 1)
+
+
+def optimal_return(grid, start_states, gamma, limit=200):
+    """The optimal return from each start state on the grid: d = d*(s, flag) steps, the
+    undiscounted return -min(d, limit) (the time limit truncates) and the discounted
+    -(1 - gamma^min(d, limit)) / (1 - gamma). Returns (return, discounted, d)."""
+    d = exact_action(grid, grid.flag, start_states)[1]
+    steps = np.minimum(d, limit)
+    return -steps.astype(np.float64), -(1 - float(gamma) ** steps) / (1 - gamma), d
+
+
+def run_controller(grid, tables, S, goals=None, delta=None, max_steps=200, rows=None):
+    """The exact controller in the true continuous simulator (float64, `mountaincar_step`)
+    from each S[i], its goal's table `tables[rows[i]]` (or the one table). Returns the
+    realised steps until gcplan.reached(float32 observation, goals[i], delta) passes, or
+    with goals=None until the flag; inf if the episode terminates first or `max_steps`
+    (per row, or one number) pass."""
+    s, n = np.array(S, np.float64).reshape(-1, 2), len(S)
+    rows = np.arange(n) if rows is None else np.asarray(rows)
+    cap = np.broadcast_to(max_steps, (n,))
+    steps, active = np.full(n, np.inf), np.ones(n, bool)
+    for t in range(1, int(np.max(cap, initial=0)) + 1):
+        i = np.flatnonzero(active & (cap >= t))
+        if len(i) == 0:
+            break
+        s[i], end = mountaincar_step(s[i], exact_action(grid, tables, s[i], rows[i])[0], grid.env)
+        obs = s[i].astype(np.float32)
+        hit = end if goals is None else reached(obs, np.asarray(goals, np.float32)[i], delta)
+        steps[i[hit]] = t
+        active[i[hit | end]] = False
+    return steps
+
+
+def discretisation_error(grid, S, G, delta, horizon=200, chunk=64):
+    """The grid's d*(s, g) against the steps the exact controller takes in the simulator,
+    on the pairs (S_i, G_i) with finite d* and non-terminal S_i (each run for at most
+    2 d* + 10 steps). Returns the shares exactly equal, within +-1, +-2 and never
+    reached, the largest |error| over the reached, the mean signed error (realised - d*),
+    and the arrays d, steps."""
+    S, G = np.asarray(S, np.float64).reshape(-1, 2), np.asarray(G, np.float32).reshape(-1, 2)
+    ds, realised = [], []
+    for lo in range(0, len(S), chunk):
+        s, g = S[lo:lo + chunk], G[lo:lo + chunk]
+        T = distances(grid, g, delta, horizon)
+        d = exact_action(grid, T, s)[1]
+        ok = np.flatnonzero((d <= horizon) & ~is_terminal(s, grid.env))
+        ds.append(d[ok])
+        realised.append(run_controller(grid, T, s[ok], g[ok], delta, 2 * d[ok] + 10, rows=ok))
+    return _summary(np.concatenate(ds), np.concatenate(realised), len(S))
+
+
+def _summary(d, steps, pairs):
+    err, share = steps - d, (lambda m: float(np.mean(m)) if len(d) else float("nan"))
+    hit = np.isfinite(err)
+    return {"pairs": pairs, "finite": len(d), "exact": share(err == 0),
+            "within_1": share(np.abs(err) <= 1), "within_2": share(np.abs(err) <= 2),
+            "never": share(~hit), "max_abs": float(np.max(np.abs(err[hit]), initial=0)),
+            "mean_signed": float(np.mean(err[hit])) if hit.any() else float("nan"),
+            "d": d, "steps": steps}
+
+
+def flag_error(grid, starts, gamma, limit=200):
+    """The exact controller's realised return from `starts` against `optimal_return`:
+    the mean of each, the summary of the steps to the flag (as `discretisation_error`;
+    inf beyond the time limit) and the realised returns themselves."""
+    opt, _, d = optimal_return(grid, starts, gamma, limit)
+    steps = run_controller(grid, grid.flag, starts, max_steps=limit)
+    ret = np.where(np.isfinite(steps), -steps, -float(limit))
+    out = _summary(np.minimum(d, limit + 1).astype(np.float64), steps, len(starts))
+    out.update(optimal_mean=float(opt.mean()), realised_mean=float(ret.mean()), realised=ret)
+    return out
+
+
+# ---- the decomposition: which part of waypoint planning fails (Algorithm 2) -----------
+
+class DiagnosticPlanner(Planner):
+    """Algorithm 2 with either of its parts exact: `exact_values` pre-plans and selects
+    s_next with V*, R* (`table_pair_values`) instead of the networks, `exact_actions`
+    executes the segment to s_next with the exact controller instead of pi_{s_next}.
+    Both learned: the planner itself. An episode also counts the waypoint switches, and
+    the segments chosen: each choice of w_j is followed until w_j is reached or twice
+    the steps predicted at the choice (log_gamma V_{w_j}(s)) have passed.
+    `tables`: D_g (`distances`) of every waypoint, in the order of `waypoints`."""
+
+    def __init__(self, agent, waypoints, reward_range, plan, preplanned, grid, tables, delta,
+                 exact_values=False, exact_actions=False):
+        if plan.cleanup is not None:
+            raise ValueError("the decomposition plans without the cleanup")
+        self.grid, self.tables = grid, tables
+        self.exact_values, self.exact_actions = exact_values, exact_actions
+        super().__init__(agent, waypoints, reward_range, plan, preplanned=preplanned, delta=delta)
+
+    def pairs(self, S, targets):
+        if self.exact_values:
+            return table_pair_values(self.grid, self.tables, S, self.gamma)
+        return super().pairs(S, targets)
+
+    def _solve(self, pv):
+        """The pre-plan, and its selection j*(w) for every waypoint: the plan from w."""
+        super()._solve(pv)
+        targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
+        select, evaluate = backups(pv["R"], pv["V"], *targets, self.plan.pessimistic, self._edges(pv))
+        self.selection = plan_step(select, evaluate, self.v)[0]
+
+    def start_episode(self):
+        super().start_episode()
+        self.chosen, self.switches, self.open, self.reached, self.segments = None, 0, [], 0, 0
+
+    def act(self, s):
+        j, _, pv = self.next_waypoint(s)
+        self._follow(s)
+        if j != self.chosen:
+            self.switches += self.chosen is not None
+            V = float(pv["V"][0, j])
+            self.open.append((j, self._step + 2 * np.log(V) / np.log(self.gamma) if V > 0 else np.inf))
+            self.segments += 1
+            self.chosen = j
+        self._step += 1
+        if self.exact_actions:
+            return int(exact_action(self.grid, self.tables[j], np.asarray(s)[None])[0][0])
+        return self.agent.act(s, self.W[j]) if self.exact_values else int(pv["a"][0, j])
+
+    def _follow(self, s):
+        """Close the segments whose waypoint s reaches (counted) or whose deadline passed."""
+        if self.open:
+            js = np.array([j for j, _ in self.open])
+            hit = reached(np.asarray(s, np.float32), self.W[js], self.delta)
+            self.reached += int(hit.sum())
+            self.open = [seg for seg, h in zip(self.open, hit) if not h and self._step <= seg[1]]
+
+
+def plan_value(planner, s, exact_pv_W, exact_pv_s):
+    """The exact value of the plan the planner chose from s (Lemma 1, Eq. 1): s -> w_j0 (its
+    choice at s), then w -> j*(w) of its pre-plan, each segment worth R*, V*:
+    u = R*[w, j*(w)] + V*[w, j*(w)] u[j*(w)] (a linear solve), and R*_{j0}(s) + V*_{j0}(s) u[j0]."""
+    sel, rows = planner.selection, np.arange(len(planner.selection))
+    A = np.eye(len(sel))
+    A[rows, sel] -= exact_pv_W["V"][rows, sel].astype(np.float64)
+    u = np.linalg.solve(A, exact_pv_W["R"][rows, sel].astype(np.float64))
+    j0 = planner.next_waypoint(s)[0]
+    return float(exact_pv_s["R"][0, j0] + exact_pv_s["V"][0, j0] * u[j0])
+
+
+VARIANTS = {  # name: (values exact, actions exact, flag waypoints in W)
+    "a": (False, False, False),       # the planner: learned values, learned pi_g
+    "b": (True, False, True),         # exact values, learned pi_g
+    "c": (False, True, False),        # learned values, the exact controller
+    "d": (True, True, True),          # both exact: the ceiling of planning with this W
+    "d_noflag": (True, True, False),  # the same without the flag in W: is there a path?
+}
+
+
+def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, delta, rng,
+                  flags=20):
+    """The decomposition of Algorithm 2 on MountainCar at one evaluation: every variant of
+    VARIANTS on the same waypoints W (with `flags` flag states added where the variant
+    says) and the same start states (`seeds`). Per variant the mean return, discounted
+    return and planned V(s0), the exact value of the plan chosen at s0 (`plan_value`),
+    the waypoint switches per episode and the share of chosen segments that reached their
+    waypoint; and the grid's optimal return and the exact controller's from the starts."""
+    grid = Grid(env, delta)
+    W = np.asarray(waypoints, np.float32)
+    WF = np.concatenate([W, flag_states(grid, flags, rng)])
+    tables = distances(grid, WF, delta)
+    exact_WF = table_pair_values(grid, tables, WF, agent.cfg.gamma)
+    n, out = len(W), {}
+    starts = []
+    for seed in seeds:
+        env.reset(seed=seed)
+        starts.append(np.array(env.unwrapped.state, np.float64))
+    opt = optimal_return(grid, np.array(starts), agent.cfg.gamma)[0]
+    controller = run_controller(grid, grid.flag, np.array(starts))
+    out["exact_optimal_return"] = float(opt.mean())
+    out["exact_controller_return"] = float(np.where(np.isfinite(controller), -controller, -200.0).mean())
+    for name, (exact_values, exact_actions, with_flags) in VARIANTS.items():
+        m = len(WF) if with_flags else n
+        exact_pv = {k: x[:m, :m] for k, x in exact_WF.items()}
+        if exact_values:
+            variant_plan, pre = replace(plan, bounds=False), exact_pv  # R* lies within the bounds
+        else:
+            variant_plan, pre = plan, preplanned
+        planner = DiagnosticPlanner(agent, WF[:m], reward_range, variant_plan, pre, grid,
+                                    tables[:m], delta, exact_values, exact_actions)
+        runs, stats = [], []
+        for seed in seeds:
+            s = env.reset(seed=seed)[0]
+            value = plan_value(planner, s, exact_pv, table_pair_values(grid, tables[:m], s[None],
+                                                                       agent.cfg.gamma))
+            runs.append((*plan_episode(env, planner, seed), value))
+            stats.append((planner.switches, planner.reached / max(planner.segments, 1)))
+        runs, stats = np.array(runs), np.array(stats)
+        out.update({f"dec_{name}_return": float(runs[:, 0].mean()),
+                    f"dec_{name}_value_true": float(runs[:, 1].mean()),
+                    f"dec_{name}_value_est": float(runs[:, 2].mean()),
+                    f"dec_{name}_plan_exact": float(runs[:, 3].mean()),
+                    f"dec_{name}_switches": float(stats[:, 0].mean()),
+                    f"dec_{name}_segments_reached": float(stats[:, 1].mean())})
+    return out

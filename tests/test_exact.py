@@ -1,0 +1,424 @@
+"""Tests of the exact MountainCar references in exact.py: the vectorised step against
+env.step, the grid's breadth-first search against brute force on the grid MDP and
+(through a sandwich derived below) against brute force in the true simulator, the exact
+controller, the optimal return and the exact pair values fed to the planner."""
+import itertools
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import exact
+import gcplan
+import planner
+
+GAMMA = 0.99
+FEW = settings(deadline=None, max_examples=25)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return gym.make("MountainCar-v0")
+
+
+@pytest.fixture(scope="module")
+def delta(env):
+    return gcplan.goal_scale(env, np.random.default_rng(0), 2000)
+
+
+@pytest.fixture(scope="module")
+def grid(env, delta):
+    return exact.Grid(env, delta)
+
+
+@pytest.fixture(scope="module")
+def fine(env, delta):
+    """A grid of cells 1/8 of the reach radius for a goal scale 2 delta (any scale will
+    do for the sandwich; this one keeps the grid at ~1M cells), and that scale."""
+    return exact.Grid(env, 2 * delta, fraction=1 / 8), 2 * delta
+
+
+def reset_state(env, seed):
+    """The float64 state env.reset(seed=seed) starts from."""
+    env.reset(seed=seed)
+    return np.array(env.unwrapped.state, np.float64)
+
+
+def error_bounds(grid, steps):
+    """E_t, t = 0..steps: a componentwise bound on |s_t - z_t| between a true state s_t and
+    the centre z_t of the grid path under the same actions, from z_0 = the centre of
+    cell(s_0), away from the wall rule (x = min_position, v < 0 -> v = 0: discontinuous)
+    and the flag.  With Delta = s - z:
+      v' = clip(v + (a-1) F - G cos 3x):  |Dv'| <= |Dv| + 3G |Dx|   (|d cos 3x / dx| <= 3,
+                                                                      clip 1-Lipschitz)
+      x' = clip(x + v'):                  |Dx'| <= |Dx| + |Dv'| <= (1 + 3G) |Dx| + |Dv|
+    so |f(s) - f(z)| <= L |s - z| with L = [[1 + 3G, 1], [3G, 1]] on (x, v), and snapping
+    f(z) to its cell's centre adds at most H = h / 2: E_0 = H, E_{t+1} = L E_t + H."""
+    G = grid.env.gravity
+    L = np.array([[1 + 3 * G, 1.0], [3 * G, 1.0]])
+    E = [grid.h / 2]
+    for _ in range(steps):
+        E.append(L @ E[-1] + grid.h / 2)
+    return E
+
+
+def first_reach(s, g, delta, h, radius, env):
+    """min{t in 1..h: some action sequence brings s into the ball ||(s_t - g)/delta|| <=
+    radius}, by exhaustive search over all 3^h sequences in the true simulator; h + 1 if
+    none does (float64 throughout, as the grid's ball test)."""
+    seqs = np.array(list(itertools.product(range(3), repeat=h)))
+    x = np.repeat(np.asarray(s, np.float64)[None], len(seqs), 0)
+    for t in range(h):
+        x = exact.mountaincar_step(x, seqs[:, t], env)[0]
+        if np.any(np.sqrt(np.sum(np.square((x - g) / delta), 1)) <= radius):
+            return t + 1
+    return h + 1
+
+
+# ---- the step ---------------------------------------------------------------------
+
+@FEW
+@given(x=st.floats(-1.2, 0.6), v=st.floats(-0.07, 0.07), a=st.integers(0, 2),
+       wall=st.booleans())
+def test_step_is_env_step_bit_for_bit(env, x, v, a, wall):
+    if wall:  # the wall rule: x clipped to min_position with v < 0
+        x, v = -1.2 + abs(v) / 3, -abs(v)
+    env.reset(seed=0)
+    env.unwrapped.state = np.array([x, v])
+    obs, reward, terminated, _, _ = env.step(a)
+    s2, term = exact.mountaincar_step(np.array([[x, v]]), np.array([a]), env)
+    assert np.array_equal(s2[0].astype(np.float32), obs)
+    assert np.array_equal(s2[0], np.array(env.unwrapped.state, np.float64))
+    assert bool(term[0]) == terminated and reward == -1.0
+
+
+def test_step_follows_whole_episodes(env):
+    """Trajectories under random actions from resets, the vectorised step run on all at
+    once: the same float32 observations and terminations as env.step at every step."""
+    rng, n, T = np.random.default_rng(1), 8, 200
+    actions = rng.integers(0, 3, (n, T))
+    actions[:4] = np.where(np.arange(T) // 30 % 2, 2, 0)  # swings that reach the wall and flag
+    s = np.array([reset_state(env, k) for k in range(n)])
+    for k in range(n):
+        env.reset(seed=k)
+        for t in range(T):
+            obs, _, terminated, truncated, _ = env.step(int(actions[k, t]))
+            s_k, term = exact.mountaincar_step(s[k:k + 1], actions[k, t:t + 1], env)
+            s[k] = s_k[0]
+            assert np.array_equal(s_k[0].astype(np.float32), obs) and term[0] == terminated
+            if terminated or truncated:
+                break
+
+
+# ---- the grid's search ------------------------------------------------------------
+
+def test_grid_cells_and_terminal_set(grid, delta, env):
+    assert np.all(grid.h <= np.float64(delta) / 3 * (1 + 1e-12))
+    rng = np.random.default_rng(2)
+    s = np.stack([rng.uniform(-1.2, 0.6, 5000), rng.uniform(-0.07, 0.07, 5000)], 1)
+    s[:100, 0], s[100:200, 1] = 0.5, 0.0  # on the flag's edges
+    c = grid.cell(s)
+    assert np.all(np.abs(s - grid.centres[c]) <= grid.h / 2 + 1e-12)
+    assert np.array_equal(grid.terminal[c], exact.is_terminal(s, env))
+    t = np.flatnonzero(grid.terminal)
+    assert np.array_equal(grid.next[t], np.repeat(t[:, None], 3, 1))  # absorbing
+
+
+@FEW
+@given(x=st.floats(-1.25, 0.65), v=st.floats(-0.075, 0.075), flag=st.booleans())
+def test_ball_cells_are_the_centres_that_pass_the_reach_test(grid, delta, env, x, v, flag):
+    """Against every cell: the centres within g's ball; for a goal on the flag (here
+    near its corner, whose ball holds non-terminal centres too) only the terminal ones."""
+    corner = np.array([0.5, 0.0]) + 0.7 * np.array([(x + 1.25) / 1.9, abs(v) / 0.075]) * delta
+    g = corner if flag else np.array([x, v])
+    want = gcplan.reached(grid.centres, g, np.float64(delta))
+    if flag:
+        assert want[~grid.terminal].any() and exact.is_terminal(g, env)
+    if exact.is_terminal(g, env):
+        want &= grid.terminal
+    assert np.array_equal(exact.ball_cells(grid, g, delta), np.flatnonzero(want))
+
+
+def bellman_holds(grid, D, targets, horizon):
+    """D is the capped shortest-path distance into `targets` iff D = 0 exactly there and,
+    elsewhere, D = 1 + min_a D(next) for non-terminal cells within the horizon, and
+    unreachable ones are terminal or have min_a D(next) >= horizon (the unique solution)."""
+    inside = np.zeros(grid.n_cells, bool)
+    inside[targets] = True
+    nxt = D[grid.next].min(1).astype(int)
+    finite = (D <= horizon) & ~inside
+    far = (D == exact.UNREACHABLE) & ~inside
+    return (np.array_equal(inside, D == 0) and not np.any(grid.terminal & finite)
+            and np.array_equal(D[finite], 1 + nxt[finite])
+            and np.all(grid.terminal[far] | (nxt[far] >= horizon)))
+
+
+def test_bfs_solves_the_bellman_equation_on_every_cell(grid, delta):
+    rng = np.random.default_rng(3)
+    goals = grid.centres[rng.integers(grid.n_cells, size=3)]
+    goals = np.vstack([goals, exact.flag_states(grid, 1, rng)])  # and a flag waypoint
+    for horizon in (200, 30):
+        for g, D in zip(goals, exact.distances(grid, goals, delta, horizon)):
+            assert bellman_holds(grid, D, exact.ball_cells(grid, g, delta), horizon)
+    assert bellman_holds(grid, grid.flag, np.flatnonzero(grid.terminal), exact.UNREACHABLE - 1)
+    assert grid.flag.max() < exact.UNREACHABLE  # every cell reaches the flag
+
+
+@FEW
+@given(cell=st.integers(0, 10**9), h=st.integers(1, 6), path=st.integers(0, 3**6 - 1),
+       noise=st.tuples(st.floats(-1, 1), st.floats(-1, 1)))
+def test_bfs_equals_brute_force_on_the_grid_mdp(grid, delta, cell, h, path, noise):
+    """D by breadth-first search against all 3^h paths on the cell graph: exactly equal
+    within the horizon h (goals near the end of a random path, so both cases occur)."""
+    c0 = cell % grid.n_cells
+    c = c0
+    for a in np.base_repr(path, 3).zfill(6)[:h]:
+        c = grid.next[c, int(a)]
+    g = grid.centres[c] + 1.5 * np.array(noise) * delta
+    target = np.zeros(grid.n_cells, bool)
+    target[exact.ball_cells(grid, g, delta)] = True
+    cells, brute = np.array([c0]), h + 1
+    for t in range(h + 1):
+        if target[cells].any():
+            brute = t
+            break
+        cells = grid.next[cells].ravel()
+    D = int(exact.distances(grid, g, delta, horizon=h)[0, c0])
+    assert min(D, h + 1) == brute
+
+
+@settings(deadline=None, max_examples=40)
+@given(x=st.floats(0, 1), v=st.floats(-0.07, 0.07), h=st.integers(1, 6),
+       seq=st.lists(st.integers(0, 2), min_size=6, max_size=6), k=st.integers(1, 6),
+       noise=st.tuples(st.floats(-1, 1), st.floats(-1, 1)), scale=st.floats(0, 1.5))
+def test_grid_distance_sandwiched_by_brute_force(env, fine, x, v, h, seq, k, noise, scale):
+    """The grid d*(s, g) = 1 + min_a D_g(cell(f(s, a))) (first step exact) against the true
+    first-reach step of balls of radius 1 -+ rho by exhaustive search (`first_reach`).
+    With rho = ||E_{h-1} / delta|| (`error_bounds`; the first step is exact, so after
+    t >= 1 steps |s_t - z_t| <= E_{t-1} <= E_{h-1}), the triangle inequality gives:
+      a grid path into g's ball (centre within 1) in d* <= h steps is a true path into the
+        ball of radius 1 + rho: T_{1+rho}(s) <= d*;
+      a true path into the ball of radius 1 - rho at T <= h is a grid path into g's ball
+        (centre within 1 - rho + rho): d* <= T_{1-rho}(s).
+    The start keeps 0.07 (h + 1) from the wall and the flag (|dx| <= 0.07 per step), where
+    the bound holds; 1e-9 of slack covers floating-point rounding in the norms."""
+    grid, delta = fine
+    lo, hi = -1.2 + 0.07 * (h + 1), 0.5 - 0.07 * (h + 1)
+    s = np.array([lo + x * (hi - lo), v])
+    k = min(k, h)
+    end = s[None]
+    for a in seq[:k]:
+        end = exact.mountaincar_step(end, [a], env)[0]
+    g = end[0] + scale * np.array(noise) * delta  # near a state k steps away, or farther
+    rho = float(np.linalg.norm(error_bounds(grid, h - 1)[-1] / delta)) + 1e-9
+    assert rho < 1
+    d = int(exact.exact_action(grid, exact.distances(grid, g, delta, horizon=h)[0], s)[1][0])
+    if d <= h:
+        assert first_reach(s, g, delta, h, 1 + rho, env) <= d
+    shrunk = first_reach(s, g, delta, h, 1 - rho, env)
+    if shrunk <= h:
+        assert d <= shrunk
+    if scale * np.hypot(*noise) <= 1 - rho:  # g within 1 - rho of a k-step state
+        assert d <= k
+
+
+def test_first_step_is_exact(env, grid, delta):
+    """d*(s, g) = 1 exactly when the grid says one step (first step exact, then the cell
+    centre within the ball), sandwiched by the true one-step distance r(s, g) =
+    min_a ||(f(s, a) - g) / delta|| with rho_0 = ||h / 2 / delta|| (E_0 of `error_bounds`):
+    r <= 1 - rho_0 implies d* = 1, and d* = 1 implies r <= 1 + rho_0. Goals sit around
+    that margin, where a first step taken from the cell centre instead would fail."""
+    rng = np.random.default_rng(7)
+    rho = float(np.linalg.norm(grid.h / 2 / np.float64(delta))) + 1e-9
+    n = 300
+    s = np.stack([rng.uniform(-1.0, 0.3, n), rng.uniform(-0.06, 0.06, n)], 1)
+    angle, r = rng.uniform(0, 2 * np.pi, n), rng.uniform(1 - 2 * rho, 1 + 2 * rho, n)
+    g = (exact.mountaincar_step(s, rng.integers(0, 3, n), env)[0]
+         + r[:, None] * np.stack([np.cos(angle), np.sin(angle)], 1) * np.float64(delta))
+    true = np.min([np.linalg.norm((exact.mountaincar_step(s, np.full(n, a), env)[0] - g)
+                                  / np.float64(delta), axis=1) for a in range(3)], axis=0)
+    one = np.array([exact.exact_action(grid, exact.distances(grid, g[i], delta, 0)[0], s[i])[1][0]
+                    for i in range(n)]) == 1
+    assert np.all(one[true <= 1 - rho]) and np.all(true[one] <= 1 + rho)
+    assert 0.1 < one.mean() < 0.9  # both sides occur
+
+
+# ---- the controller and the optimum -----------------------------------------------
+
+def test_controller_reaches_the_goal_in_exactly_d_steps_on_the_grid(grid, delta):
+    rng = np.random.default_rng(4)
+    goals = np.vstack([grid.centres[rng.integers(grid.n_cells, size=2)],
+                       exact.flag_states(grid, 1, rng)])
+    tables = list(exact.distances(grid, goals, delta)) + [grid.flag]
+    for D in tables:
+        start = rng.choice(np.flatnonzero((D > 0) & (D < exact.UNREACHABLE)), 500)
+        c, left = start.copy(), D[start].astype(int)
+        a, d = exact.exact_action(grid, D, grid.centres[c])
+        assert np.array_equal(d, left)  # d* of a centre outside the ball is its D
+        for _ in range(left.max()):
+            moving = left > 0
+            a = exact.exact_action(grid, D, grid.centres[c[moving]])[0]
+            c[moving] = grid.next[c[moving], a]
+            left[moving] -= 1
+            assert np.array_equal(D[c].astype(int), left)  # one step closer, every step
+        assert np.all(D[c] == 0)
+
+
+def test_optimal_return_and_the_controller_in_the_simulator(env, grid):
+    """On the grid every start of the reset sweep reaches the flag within the time limit;
+    the controller's realised return (a true trajectory, so a lower bound on the true
+    optimum) is the one env.step gives when the controller drives the environment, and
+    from 100 reset seeds it too beats the time limit: the true optimum is above -200."""
+    ret, disc, d = exact.optimal_return(grid, exact.reset_states(), GAMMA)
+    assert np.all(ret > -200) and np.allclose(disc, -(1 - GAMMA ** d) / (1 - GAMMA))
+    starts = np.array([reset_state(env, k) for k in range(100)])
+    out = exact.flag_error(grid, starts, GAMMA)
+    assert np.all(out["realised"] > -200)
+    assert out["realised_mean"] == pytest.approx(np.mean(out["realised"]))
+    for k in (0, 1):  # the same controller through the environment itself
+        env.reset(seed=k)
+        total, done = 0.0, False
+        while not done:
+            a = exact.exact_action(grid, grid.flag, np.array(env.unwrapped.state)[None])[0][0]
+            _, r, terminated, truncated, _ = env.step(int(a))
+            total, done = total + r, terminated or truncated
+        assert total == out["realised"][k]
+
+
+# ---- the exact pair values --------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def waypoints(env, grid):
+    """Buffer-like non-terminal states (energy-pumping episodes with random actions), one
+    step further from each of a few of them, and flag waypoints."""
+    rng, states = np.random.default_rng(5), []
+    for k in range(3):
+        s, _ = env.reset(seed=k)
+        for _ in range(200):
+            a = int(rng.integers(3)) if rng.random() < 0.3 else (2 if s[1] >= 0 else 0)
+            s, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                break
+            states.append(s)
+    S = np.array(states, np.float32)[rng.choice(len(states), 20, replace=False)]
+    one = exact.mountaincar_step(S[:10], rng.integers(0, 3, 10), env)[0].astype(np.float32)
+    return np.vstack([S, one, exact.flag_states(grid, 4, rng)])
+
+
+def test_exact_pair_values(grid, delta, waypoints, env):
+    W = waypoints
+    pv = exact.exact_pair_values(grid, W, W, delta, GAMMA, chunk=16)
+    V, R = pv["V"], pv["R"]
+    assert V.dtype == R.dtype == np.float32 and V.shape == R.shape == pv["a"].shape == (len(W),) * 2
+    assert np.all((V >= 0) & (V <= np.float32(GAMMA)))
+    end = exact.is_terminal(W, env)
+    assert end.sum() >= 4 and np.all(V[end] == 0) and np.all(R[end] == 0)
+    lower, upper = planner.reward_bounds(V[~end], -1.0, -1.0, GAMMA)
+    assert np.all(R[~end] >= lower - 1e-4) and np.all(R[~end] <= upper + 1e-4)
+    assert np.all(R[~end][V[~end] == 0] == np.float32(-1 / (1 - GAMMA)))
+    finite = (V > 0) & ~end[:, None]
+    assert np.allclose(V[finite], GAMMA ** pv["d"][finite], rtol=1e-6)
+    # a goal one step away: V = gamma, R = -1, and the action taken gets there on the grid
+    rows, cols = np.arange(10), 20 + np.arange(10)
+    assert np.all(V[rows, cols] == np.float32(GAMMA)) and np.all(R[rows, cols] == -1)
+    D = exact.distances(grid, W[cols], delta)
+    a = pv["a"][rows, cols]
+    nxt = exact.mountaincar_step(W[rows], a, env)[0]
+    assert np.all(D[np.arange(10), grid.cell(nxt)] == 0)
+    # the chunking over goals changes nothing; d* agrees with the controller's
+    again = exact.exact_pair_values(grid, W[:12], W[:20], delta, GAMMA, chunk=64)
+    assert all(np.array_equal(again[k], pv[k][:12, :20]) for k in pv)
+    d = exact.exact_action(grid, D, W[rows], rows=np.arange(10))[1]
+    assert np.array_equal(d, pv["d"][rows, cols])
+    # a shorter horizon cuts exactly the pairs beyond it
+    short = exact.exact_pair_values(grid, W[:12], W[:20], delta, GAMMA, horizon=5)
+    cut = pv["d"][:12, :20] > 5
+    assert np.array_equal(short["V"], np.where(cut, 0, pv["V"][:12, :20]))
+    assert np.all(short["R"][cut & ~end[:12, None]] == np.float32(-1 / (1 - GAMMA)))
+    # into a flag waypoint: never sooner than into the whole flag
+    flag_d = exact.exact_action(grid, grid.flag, W[~end])[1]
+    assert np.all(pv["d"][~end][:, end] >= flag_d[:, None])
+
+
+def test_dp_with_flag_waypoints_gives_the_optimal_return(env, grid, delta):
+    """W = a start state, the flag waypoint where its shortest grid path enters the flag,
+    and a few other flag waypoints: the waypoint DP (planner.solve, Eq. 3 and Eq. 7, and
+    planner.Planner given them as `preplanned`) values the start exactly at the optimal
+    discounted return (the distance into a flag waypoint is never below the distance to
+    the flag, and equals it for the one entered), each flag waypoint at 0."""
+    s0 = reset_state(env, 3).astype(np.float32)
+    a = exact.exact_action(grid, grid.flag, s0)[0]
+    c = grid.cell(exact.mountaincar_step(s0[None], a, env)[0])[0]
+    while not grid.terminal[c]:
+        c = grid.next[c, np.argmin(grid.flag[grid.next[c]])]
+    rng = np.random.default_rng(6)
+    W = np.vstack([s0, grid.centres[c].astype(np.float32), exact.flag_states(grid, 5, rng)])
+    pv = exact.exact_pair_values(grid, W, W, delta, GAMMA)
+    best = exact.optimal_return(grid, W[:1], GAMMA)[1][0]
+    assert pv["R"][0, 1] == pytest.approx(best, abs=1e-4)
+    for targets in ((), (pv["R_target"], pv["V_target"])):
+        v = planner.solve(pv["R"], pv["V"], *targets, tol=1e-9)
+        assert v[0] == pytest.approx(best, abs=1e-3) and np.all(v[1:] == 0)
+    agent = gcplan.Agent(2, 3, gcplan.AgentConfig(hidden=(8,)), np.random.default_rng(0))
+    plan = planner.Planner(agent, W, plan=planner.PlanConfig(solver="policy"), preplanned=pv)
+    assert plan.v[0] == pytest.approx(best, abs=1e-3)
+
+
+DEFAULT_PLAN = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True)
+
+
+def small_agent(seed=0):
+    return gcplan.Agent(2, 3, gcplan.AgentConfig(hidden=(16, 16)), np.random.default_rng(seed))
+
+
+def test_the_decomposition_with_both_parts_learned_is_the_planner(env, grid, delta, waypoints):
+    """DiagnosticPlanner with learned values and actions (variant "a") pre-plans the same v
+    and, on every state of an episode, takes the same action as planner.Planner."""
+    agent = small_agent()
+    W = waypoints[:24]
+    plain = planner.Planner(agent, W, (-1.0, -1.0), DEFAULT_PLAN, delta=delta)
+    diag = exact.DiagnosticPlanner(agent, W, (-1.0, -1.0), DEFAULT_PLAN, None, grid,
+                                   exact.distances(grid, W, delta), delta)
+    np.testing.assert_array_equal(diag.v, plain.v)
+    s, done, steps = env.reset(seed=1)[0], False, 0
+    diag.start_episode()
+    while not done and steps < 60:
+        a = plain.act(s)
+        assert diag.act(s) == a
+        s, _, terminated, truncated, _ = env.step(a)
+        done, steps = terminated or truncated, steps + 1
+    assert diag.segments == diag.switches + 1 >= 1
+
+
+def test_the_exact_planners_estimate_is_the_exact_value_of_its_plan(env, grid, delta, waypoints):
+    """With exact values (variants "b", "d"), V(s0) is a backup of the exact DP, so it is
+    the exact value of the plan chosen at s0 (`plan_value`, Lemma 1 by a linear solve),
+    within the DP's tolerance; and the exact controller following a plan that enters
+    the flag reaches it: return > -200 whenever that value is above -100."""
+    agent = small_agent()
+    s0 = np.asarray(env.reset(seed=3)[0], np.float32)
+    W = np.vstack([s0, waypoints])
+    tables = exact.distances(grid, W, delta)
+    pv = exact.table_pair_values(grid, tables, W, GAMMA)
+    plan = planner.PlanConfig(max_segment=200, pessimistic=True)
+    diag = exact.DiagnosticPlanner(agent, W, (-1.0, -1.0), plan, pv, grid, tables, delta,
+                                   exact_values=True, exact_actions=True)
+    value = exact.plan_value(diag, s0, pv, exact.table_pair_values(grid, tables, s0[None], GAMMA))
+    assert diag.value(s0) == pytest.approx(value, abs=1e-3)
+    ret, _, _ = planner.plan_episode(env, diag, 3)
+    assert value > -99 and ret > -200
+
+
+def test_plan_value_follows_the_selection(grid, delta, waypoints):
+    """plan_value on a hand-made selection: w0 -> w1 -> w2 -> w2 (a terminal row of value 0)
+    is R01 + V01 (R12 + V12 * 0), from s through its chosen w0."""
+    class Chosen:
+        selection = np.array([1, 2, 2])
+        def next_waypoint(self, s):
+            return 0, None, None
+    R = np.array([[0, -3, 0], [0, 0, -5], [0, 0, 0]], np.float32)
+    V = np.array([[0, 0.9, 0], [0, 0, 0.8], [0, 0, 0]], np.float32)
+    at_s = {"R": np.array([[-2, 0, 0]], np.float32), "V": np.array([[0.5, 0, 0]], np.float32)}
+    want = -2 + 0.5 * (-3 + 0.9 * (-5 + 0.8 * 0))
+    assert exact.plan_value(Chosen(), None, {"R": R, "V": V}, at_s) == pytest.approx(want, rel=1e-6)
