@@ -24,7 +24,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from gcplan import reached
+from gcplan import reached, sample_goal
 from planner import Planner, backups, plan_step, plan_episode
 
 UNREACHABLE = 255  # D beyond the horizon (distances are uint8; horizon <= 254)
@@ -293,8 +293,6 @@ class DiagnosticPlanner(Planner):
 
     def __init__(self, agent, waypoints, reward_range, plan, preplanned, grid, tables, delta,
                  exact_values=False, exact_actions=False):
-        if plan.cleanup is not None:
-            raise ValueError("the decomposition plans without the cleanup")
         self.grid, self.tables = grid, tables
         self.exact_values, self.exact_actions = exact_values, exact_actions
         super().__init__(agent, waypoints, reward_range, plan, preplanned=preplanned, delta=delta)
@@ -308,12 +306,13 @@ class DiagnosticPlanner(Planner):
         """The pre-plan, and its selection j*(w) for every waypoint: the plan from w."""
         super()._solve(pv)
         targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
-        select, evaluate = backups(pv["R"], pv["V"], *targets, self.plan.pessimistic, self._edges(pv))
+        select, evaluate = backups(pv["R"], pv["V"], *targets, self.plan.pessimistic, self.usable(pv))
         self.selection = plan_step(select, evaluate, self.v)[0]
 
     def start_episode(self):
         super().start_episode()
         self.chosen, self.switches, self.open, self.reached, self.segments = None, 0, [], 0, 0
+        self._step = 0
 
     def act(self, s):
         j, _, pv = self.next_waypoint(s)
@@ -405,3 +404,44 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
                     f"dec_{name}_switches": float(stats[:, 0].mean()),
                     f"dec_{name}_segments_reached": float(stats[:, 1].mean())})
     return out
+
+
+# ---- CartPole: the best possible goal-conditioned return (beside Fig. 1a) -------------
+
+def cartpole_step(env, states, action):
+    """CartPole-v1's dynamics (gymnasium's Euler step, its constants read from `env`) for
+    an (n, 4) float64 batch of states and one action: (next states, terminated)."""
+    u = env.unwrapped
+    x, x_dot, theta, theta_dot = states.T
+    force = u.force_mag if action == 1 else -u.force_mag
+    cos, sin = np.cos(theta), np.sin(theta)
+    temp = (force + u.polemass_length * theta_dot**2 * sin) / u.total_mass
+    theta_acc = (u.gravity * sin - cos * temp) / (u.length * (4.0 / 3.0 - u.masspole * cos**2 / u.total_mass))
+    x_acc = temp - u.polemass_length * theta_acc * cos / u.total_mass
+    nxt = np.stack([x + u.tau * x_dot, x_dot + u.tau * x_acc,
+                    theta + u.tau * theta_dot, theta_dot + u.tau * theta_acc], axis=1)
+    terminated = (np.abs(nxt[:, 0]) > u.x_threshold) | (np.abs(nxt[:, 2]) > u.theta_threshold_radians)
+    return nxt, terminated
+
+
+def best_gc_return(env, delta, rng, goals=200, horizon=20, gamma=0.99, d_range=(1.0, 10.0)):
+    """Beside Fig. 1a: the best possible goal-conditioned return E[gamma^T] on the paper's
+    goals (Sec. 4.1: g = s_0 + d delta z from reset states, as `gc_evaluate` draws them) on CartPole,
+    which is deterministic: for each goal, an exhaustive search over all 2^horizon
+    open-loop action sequences for the first step T at which g can be reached (0 if
+    it cannot within `horizon` steps, so this is a lower bound of the best return)."""
+    total = 0.0
+    for _ in range(goals):
+        s0, _ = env.reset(seed=int(rng.integers(2**31)))
+        g = sample_goal(np.asarray(s0, np.float32), delta, rng, d_range)
+        frontier = np.array(env.unwrapped.state, np.float64)[None]
+        for t in range(1, horizon + 1):  # breadth first: all 2^t action sequences of length t
+            frontier, ended = (np.concatenate(z) for z in zip(*(cartpole_step(env, frontier, a)
+                                                                  for a in (0, 1))))
+            if np.any(reached(frontier.astype(np.float32), g, delta)):
+                total += gamma**t
+                break
+            frontier = frontier[~ended]
+            if len(frontier) == 0:
+                break
+    return total / goals

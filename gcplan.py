@@ -71,10 +71,6 @@ class AgentConfig:
                 raise ValueError(f"AgentConfig: {message}")
 
 
-PLANNER_FIELDS_OF_OLD_FILES = ("plan_solver", "plan_bounds", "plan_max_segment",
-                               "plan_pessimistic", "plan_spread")
-
-
 # ---- goals (Sec. 4.1) ---------------------------------------------------------------
 
 def goal_scale(env, rng, steps):
@@ -150,45 +146,48 @@ class TDNet:
         self.online = MLP(sizes, rng)
         self.target = self.online.copy()
 
-    def loss_grad(self, out, cache, a, y, weight=None):
-        """The loss mean_i w_i (y_i - net(x_i)[a_i])^2 and its gradient (into
-        `online.grad`), given the forward pass (out, cache) of the batch x."""
-        B = len(a)
-        rows = np.arange(B)
-        err = out[rows, a] - y
-        w = np.ones_like(err) if weight is None else weight
-        dy = np.zeros_like(out)
-        dy[rows, a] = (2.0 / B) * w * err
-        self.online.backward(cache, dy)
-        return float(np.mean(w * np.square(err)))
+
+def at(values, actions):
+    """values[..., i, actions_i]: each row's value at its own action (of every member)."""
+    return values[..., np.arange(len(actions)), actions]
 
 
-def bootstrap(next_online, next_target, a_next, clipped):
-    """The value of the next state in the TD target: min(Q(s', a'), Q'(s', a')) with
-    clipping (Eq. 6), the target network's Q'(s', a') without (Eq. 5)."""
-    rows = np.arange(len(a_next))
-    if clipped:
-        return np.minimum(next_online[rows, a_next], next_target[rows, a_next])
-    return next_target[rows, a_next]
-
-
-def _passes(members, x_both, B):
-    """The forward passes of Algorithm 1's update step, for each member (a TDNet): (net,
-    its online outputs Q(s, ., g) and Q(s', ., g) on x_both with their cache, and its
-    target's Q'(s', ., g) on the s' half)."""
-    return [(net, *net.online.forward(x_both), net.target(x_both[B:])) for net in members]
-
-
-def ensemble_mean(outputs):
-    """The members' mean of their outputs Q_k(s, ., g), the values pi_g is greedy on; one
-    member's own outputs unchanged."""
-    return outputs[0] if len(outputs) == 1 else np.mean(outputs, axis=0)
+def ensemble_mean(values):
+    """The members' mean along the first axis, the Q values pi_g is greedy on; one
+    member's values unchanged, without a NumPy call."""
+    return values[0] if len(values) == 1 else np.mean(values, axis=0)
 
 
 def lowest(values):
     """The members' elementwise minimum: the ensemble's pessimistic estimate (SoRB)."""
     values = list(values)
     return values[0] if len(values) == 1 else np.minimum.reduce(values)
+
+
+class Outputs:
+    """A network's outputs in one update, with a first axis over the members (one in the
+    paper): online = [Q(s, ., g); Q(s', ., g)] from one forward pass of the 2B rows
+    x = [(s, g); (s', g)], its halves s and s2, and the target's target_s2 = Q'(s', ., g)."""
+
+    def __init__(self, members, x):
+        B = len(x) // 2
+        passes = [net.online.forward(x) for net in members]
+        self.members, self.caches = members, [cache for _, cache in passes]
+        self.online = np.array([out for out, _ in passes])
+        self.s, self.s2 = self.online[:, :B], self.online[:, B:]
+        self.target_s2 = np.array([net.target(x[B:]) for net in members])
+
+    def loss_grad(self, a, y, weight=1.0):
+        """L = (1/B) sum_i w_i (y_i - Q(s_i, a_i, g_i))^2 of each member and its gradient
+        (y held fixed) into the member's online.grad; returns the members' mean L."""
+        B, rows = len(a), np.arange(len(a))
+        err = self.s[:, rows, a] - y
+        dy = np.zeros(self.s.shape, self.s.dtype)
+        dy[:, rows, a] = (2.0 / B) * weight * err
+        for net, cache, dy_k in zip(self.members, self.caches, dy):
+            net.online.backward([c[:B] for c in cache], dy_k)
+        losses = [float(loss.sum() / B) for loss in weight * np.square(err)]
+        return sum(losses) / len(losses)
 
 
 class Agent:
@@ -228,8 +227,7 @@ class Agent:
         V_g(s) = Q(s, pi_g(s), g), with an ensemble the members' lowest."""
         qs = [net.online(x) for net in self.Qs]
         a = np.argmax(ensemble_mean(qs), axis=1)
-        rows = np.arange(len(a))
-        return a, lowest(q[rows, a] for q in qs)
+        return a, lowest(at(q, a) for q in qs)
 
     def act(self, s, g, rng=None, epsilon=0.0):
         """pi_g(s) = argmax_a Q(s, a, g); with probability epsilon a uniform action."""
@@ -240,49 +238,43 @@ class Agent:
     def update(self, batch):
         """The update step of Algorithm 1 on one minibatch; returns the losses.
 
-        a' = argmax_b Q(s', b, g)                       (argmax_b Q'(s', b, g) unclipped)
-        y_Q = r_g + gamma (1 - d) min(Q(s', a', g), Q'(s', a', g))      (Eq. 6; Eq. 5)
-        y_R = r   + gamma (1 - d) min(R(s', a', g), R'(s', a', g))      (Eq. 4 with Eq. 6)
-        d = 1[terminated or r_g = 1];  L_R only where a = pi_g(s) (on-policy, Eq. 4).
-        An ensemble: a' and pi_g from the members' mean Q, each member's y from itself.
+        a'  = argmax_b Q(s', b, g)                                  (Eq. 5: argmax_b Q'(s', b, g))
+        y_Q = r_g + gamma (1 - d) min(Q(s', a', g), Q'(s', a', g))  (Eq. 6; Eq. 5: Q'(s', a', g))
+        y_R = r   + gamma (1 - d) min(R(s', a', g), R'(s', a', g))  (Eq. 4, with Eq. 6 or 5)
+        L_Q = mean (y_Q - Q(s, a, g))^2,   L_R = mean 1[a = pi_g(s)] (y_R - R(s, a, g))^2
+        d = 1[terminated or r_g = 1]: a goal episode ends where g is reached.
+        The DQN baseline: g = 0, r in place of r_g, d = terminated, no R.
+        An ensemble: a' and pi_g(s) from the members' mean Q, each member's y its own.
         """
-        cfg = self.cfg
-        s, a, s2 = batch["s"], batch["a"], batch["s2"]
-        g = batch["g"] if self.goal_conditioned else np.zeros_like(s)
+        cfg, s, a, r, s2 = self.cfg, batch["s"], batch["a"], batch["r"], batch["s2"]
         B = len(a)
+        if self.goal_conditioned:
+            g, r_g = batch["g"], batch["r_g"]
+            done = batch["terminated"] | (r_g == 1)
+        else:
+            g, r_g, done = np.zeros_like(s), r, batch["terminated"]
+        discount = cfg.gamma * (1.0 - done.astype(np.float32))  # gamma (1 - d)
         # (s, g) and (s', g) in one forward pass of 2B rows: the update is bound by the
         # number of NumPy calls, not by arithmetic.
-        x_both = np.concatenate([np.concatenate([s, g], 1), np.concatenate([s2, g], 1)])
-        if self.goal_conditioned:
-            reward, done = batch["r_g"], batch["terminated"] | (batch["r_g"] == 1)
-        else:
-            reward, done = batch["r"], batch["terminated"]
-        discount = cfg.gamma * (1.0 - done.astype(np.float32))  # gamma (1 - d)
+        x = np.concatenate([np.concatenate([s, g], 1), np.concatenate([s2, g], 1)])
+        clip = np.minimum if cfg.clipped else lambda online, target: target  # Eq. 6; Eq. 5
 
-        q_out = _passes(self.Qs, x_both, B)
-        next_q = [online[B:] if cfg.clipped else target for _, online, _, target in q_out]
-        a_next = np.argmax(ensemble_mean(next_q), axis=1)  # pi_g(s'): greedy on the mean
-        losses = {"loss_q": self._td_loss(q_out, reward, discount, a, a_next)}
-        if self.Rs:
-            r_out = _passes(self.Rs, x_both, B)
-            q = ensemble_mean([online[:B] for _, online, _, _ in q_out])
-            on_policy = (a == np.argmax(q, axis=1)).astype(np.float32)
-            losses["loss_r"] = self._td_loss(r_out, batch["r"], discount, a, a_next, on_policy)
-        if not all(np.isfinite(loss) for loss in losses.values()):
+        Q = Outputs(self.Qs, x)
+        pi = np.argmax(ensemble_mean(Q.online), axis=-1)  # pi_g(s) and pi_g(s'), 2B rows
+        a2 = pi[B:] if cfg.clipped else np.argmax(ensemble_mean(Q.target_s2), axis=-1)  # a'
+        y_Q = r_g + discount * at(clip(Q.s2, Q.target_s2), a2)
+        losses = {"loss_q": Q.loss_grad(a, y_Q)}
+        if self.goal_conditioned:
+            R = Outputs(self.Rs, x)
+            y_R = r + discount * at(clip(R.s2, R.target_s2), a2)
+            on_policy = (a == pi[:B]).astype(np.float32)  # 1[a = pi_g(s)]
+            losses["loss_r"] = R.loss_grad(a, y_R, on_policy)
+        if not all(math.isfinite(loss) for loss in losses.values()):
             values = ", ".join(f"{name} {loss:.3g}" for name, loss in losses.items())
             raise FloatingPointError(f"the TD loss diverged ({values})")
-        self.opt.step([self.grad])
+        self.opt.step([self.grad])  # Q and R, every member: one flat array
         polyak(self.target_params, self.params, cfg.tau)
         return losses
-
-    def _td_loss(self, passes, reward, discount, a, a_next, weight=None):
-        """The members' mean TD loss, y = reward + discount * bootstrap at the shared a'
-        (`bootstrap`: Eq. 6 or Eq. 5), each member's gradient into its own `online.grad`."""
-        B, total = len(a), 0.0
-        for net, both, cache, next_target in passes:
-            y = reward + discount * bootstrap(both[B:], next_target, a_next, self.cfg.clipped)
-            total += net.loss_grad(both[:B], [c[:B] for c in cache], a, y, weight)
-        return total / len(passes)
 
     def save(self, path, **arrays):
         """Save Q, Q', R, R' (of every member), the AgentConfig and any arrays (waypoints,
@@ -312,8 +304,6 @@ class Agent:
             saved = None
         if not isinstance(saved, dict):
             raise ValueError(f"{path}: no readable AgentConfig (not a saved agent?)")
-        # Files of the previous version also hold the planner's fields, now planner.PlanConfig.
-        saved = {k: v for k, v in saved.items() if k not in PLANNER_FIELDS_OF_OLD_FILES}
         unknown = sorted(set(saved) - {f.name for f in fields(AgentConfig)})
         if unknown:  # a field this version does not know would change what the agent does
             raise ValueError(f"{path}: AgentConfig fields {', '.join(unknown)} are unknown to this "

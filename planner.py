@@ -8,7 +8,8 @@ solved by iterating it (Eq. 3): the R-network is the reward model, the goal-cond
 value V_g(s) = E[gamma^T] the (state-dependent, multi-step) discount.
 """
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -30,7 +31,9 @@ def paper_iteration(R, V, R_target=None, V_target=None, tol=1e-6, max_iters=3000
     R_e, V_e = (R, V) if R_target is None else (np.minimum(R, R_target), np.minimum(V, V_target))
     rows, v = np.arange(len(R)), np.zeros(len(R))  # float64: float32 cannot resolve tol near 1/(1-gamma)
     for it in range(1, max_iters + 1):
-        j = _select((R, V, V), v)  # argmax_j R + V v[j], a block of rows at a time: in cache
+        # j = np.argmax(R + V * v, axis=1) (Eq. 3), with the same bits a block of rows at
+        # a time, so that the scores stay in cache (faster for large N):
+        j = _select((R, V, V), v)
         v_new = R_e[rows, j] + V_e[rows, j] * v[j]
         change, v = float(np.max(np.abs(v_new - v))), v_new
         if change <= tol:
@@ -38,47 +41,31 @@ def paper_iteration(R, V, R_target=None, V_target=None, tol=1e-6, max_iters=3000
     return v, {"iterations": max_iters, "converged": False, "change": change}
 
 
-def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pessimistic=False,
+def solve(R, V, R_target=None, V_target=None, usable=None, solver="iterate", pessimistic=False,
           tol=1e-6, max_iters=3000, return_info=False):
-    """The value v[i] = V(w_i) of the best plan from every waypoint, R[i, j] = R_{w_j}(w_i),
-    V[i, j] = V_{w_j}(w_i).
+    """v[i] = V(w_i), the value of the best plan from every waypoint, for R[i, j] = R_{w_j}(w_i),
+    V[i, j] = V_{w_j}(w_i), and the targets R', V' if given (R~ = min(R, R'), V~ = min(V, V')):
 
-    Without targets, the fixed point of Eq. 3, v[i] = max_j R[i, j] + V[i, j] v[j].
-    With targets, Eq. 7: select j* = argmax_j R[i, j] + V[i, j] v[j] with the online
-    values, evaluate v[i] = min(R, R')[i, j*] + min(V, V')[i, j*] v[j*] with the min.
-    Beyond the paper:
-    - `pessimistic` (with targets): the online and target networks as an ensemble of two,
-      aggregated pessimistically for selection and evaluation alike,
-      v[i] = max_j min(R, R')[i, j] + min(V[i, j] v[j], V'[i, j] v[j]), the lowest backup
-      that R in [min(R, R'), max(R, R')] and V in [min(V, V'), max(V, V')] allow (for
-      v >= 0 this is Eq. 7's evaluation, for v < 0 the larger V is the pessimistic one);
-      a contraction like Eq. 3.
-    - `edges` (boolean) restricts the max to the trusted pairs; a row without any trusted
-      pair keeps all of its pairs (`usable_pairs`). Entries outside these pairs are never
-      read: they may be NaN (see `pair_values`).
+        Eq. 3 (no targets)   v[i] = max_j R[i, j] + V[i, j] v[j]
+        Eq. 7 (targets)      v[i] = R~[i, j*] + V~[i, j*] v[j*],  j* = argmax_j R + V v[j]
+        `pessimistic`        v[i] = max_j R~[i, j] + min(V[i, j] v[j], V'[i, j] v[j])
 
-    solver="iterate": the paper's iteration of the update rule from v = 0 until no entry
-      changes by more than `tol`, at most `max_iters` times (`paper_iteration`). Eq. 3 is
-      a contraction (factor max V < 1) and converges; Eq. 7 need not, and may cycle.
-      With `edges` or `pessimistic`, the contractions (Eq. 3, the pessimistic backup)
-      sweep only the pairs that a later sweep can still select (`_selectable`), with
-      the same iterates.
-    solver="policy": exact policy iteration: evaluate a selection j* by a linear solve,
-      re-select, until the selection repeats (a few dozen solves where the iteration
-      takes thousands of sweeps). Eq. 3 and the pessimistic backup: their fixed point,
-      within `tol` of the iteration's (a last sweep checks it). With Eq. 7's targets, the
-      selection that solves Eq. 3 on the online values, evaluated exactly with the min:
-      always converges, to the value of one concrete waypoint plan.
-
-    Non-convergence is reported with a RuntimeWarning, values that overflow with a
-    ValueError. With `return_info` also returns {"iterations", "converged", "change"}.
-    """
+    The pessimistic backup reads the online and target networks as an ensemble of two: the
+    lowest backup that R and V between theirs allow, a contraction like Eq. 3 (Eq. 7 need not
+    converge). `usable` (boolean) restricts the max to those pairs, a row with none keeping
+    all (`usable_pairs`); no other pair is read (they may be NaN, `pair_values`).
+    solver="iterate": the paper's iteration from v = 0 until no entry changes by more than
+    `tol`. solver="policy": exact policy iteration, a few dozen linear solves where the
+    iteration takes thousands of sweeps; with Eq. 7's targets, the selection that solves
+    Eq. 3 on the online values, evaluated exactly with the min (it cannot cycle).
+    A RuntimeWarning if not converged, a ValueError on overflow; with `return_info` also
+    {"iterations", "converged", "change"}."""
     R = np.asarray(R)
-    if edges is not None:
-        edges = np.asarray(edges, bool)
-        if edges.shape != R.shape:
-            raise ValueError(f"edges must be {R.shape}, got shape {edges.shape}")
-    usable = None if edges is None else usable_pairs(edges)
+    if usable is not None:
+        usable = np.asarray(usable, bool)
+        if usable.shape != R.shape:
+            raise ValueError(f"usable must be {R.shape}, got shape {usable.shape}")
+        usable = usable_pairs(usable)
     R = _check_matrix("R", R, usable=usable)
     V = _check_matrix("V", V, R.shape, usable)
     if (R_target is None) != (V_target is None):
@@ -97,10 +84,10 @@ def solve(R, V, R_target=None, V_target=None, edges=None, solver="iterate", pess
         raise ValueError("pessimistic needs R_target and V_target")
     if max_iters < 1:
         raise ValueError(f"max_iters must be positive, got {max_iters}")
-    if solver == "iterate" and edges is None and not pessimistic:
+    if solver == "iterate" and usable is None and not pessimistic:
         v, info = paper_iteration(R, V, R_target, V_target, tol, max_iters)
     else:
-        select, evaluate = backups(R, V, R_target, V_target, pessimistic, edges)
+        select, evaluate = backups(R, V, R_target, V_target, pessimistic, usable)
         step = _policy_iteration if solver == "policy" else _value_iteration
         v, info = step(select, evaluate, tol, max_iters)
     if not np.all(np.isfinite(v)):
@@ -117,20 +104,15 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
 
     a[i, j] = argmax_a Q(s_i, a, g_j),  V = Q(s_i, a, g_j),  R = R(s_i, a, g_j),
     and with `targets` the target networks' V' = Q'(s_i, a, g_j), R' = R'(s_i, a, g_j).
-    An ensemble (AgentConfig.critics): a from the members' mean Q, and each of V, R, V'
-    and R' the members' lowest (SoRB's pessimistic aggregate), so that every planner
-    reads the ensemble as one pessimistic network and its target.
-    V and V' are clipped to [0, gamma]: the true V_g(s) = E[gamma^T] with T >= 1 lies
-    there, and it keeps Eq. 3 a contraction. Pairs go through the networks in chunks of
-    about `chunk_pairs`, so memory stays bounded whatever N is; the results, about
-    24 len(S) len(G) bytes, are refused above `memory_budget` bytes (a ValueError).
+    V and V' are clipped to [0, gamma], where the true V_g(s) = E[gamma^T], T >= 1, lies
+    (it keeps Eq. 3 a contraction). An ensemble (AgentConfig.critics) reads as one
+    pessimistic network: a from the members' mean Q, each of V, R, V', R' their lowest.
 
-    With `trust` (a threshold on V, gamma^k_max), only the pairs that can be selected are
-    worth R, V' and R': Q runs on every pair, the other networks only on
-    usable = `usable_pairs`(V >= trust), returned as "usable"; elsewhere R, V' and R' are
-    NaN, so that nothing can read them unnoticed. On the usable pairs a and V are bit for
-    bit those without `trust`, and R, V', R' equal them within float32 rounding
-    (`_forward_rows`).
+    With the cut-off `trust` = gamma^k_max, R, V' and R' run only on the pairs the planner
+    can read, "usable" = `usable_pairs`(V >= trust) (returned), and are NaN elsewhere; there
+    a and V are bit for bit, R, V', R' within float32 rounding (`_forward_rows`), those
+    without `trust`. Pairs run in chunks of about `chunk_pairs`; results above
+    `memory_budget` bytes (about 24 len(S) len(G)) are refused with a ValueError.
     """
     S, G = np.asarray(S, np.float32), np.asarray(G, np.float32)
     n, m = len(S), len(G)
@@ -172,14 +154,14 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
 @dataclass(frozen=True)
 class PlanConfig:
     """The planner variant; the defaults are the paper's planner (Algorithm 2: Eq. 7 for an
-    agent trained with the TD3-style target, Eq. 3 without, iterated; every pair trusted)."""
-    solver: str = "iterate"       # "iterate" (Eq. 3/7 as in the paper) or "policy" (`solve`)
-    bounds: bool = False          # project R onto the bounds from V and the reward range
-    max_segment: int = None       # k_max: trust only pairs with V >= gamma^k_max
-    pessimistic: bool = False     # select and evaluate by the lowest backup of Q/Q', R/R'
-    k_nearest: int = None         # of each waypoint's trusted pairs keep the k nearest (SGM)
-    cleanup: float = None         # m: drop an edge not traversed in m x its predicted steps (SGM)
-    commit: bool = False          # follow a chosen waypoint until reached or m x its steps (SGM)
+    agent trained with the TD3-style target, Eq. 3 without, iterated; every pair usable)."""
+    solver: str = "iterate"        # "iterate" (Eq. 3/7 as in the paper) or "policy" (`solve`)
+    bounds: bool = False           # project R onto the bounds from V and the reward range
+    max_segment: int = None        # k_max: only the pairs with V >= gamma^k_max are usable
+    pessimistic: bool = False      # select and evaluate by the lowest backup of Q/Q', R/R'
+    k_nearest: int = None          # of each waypoint's usable pairs keep the k nearest (SGM)
+    deadline_factor: float = None  # m: an edge fails unreached at m x its predicted steps (SGM)
+    commit: bool = False           # follow a chosen waypoint until reached or its deadline (SGM)
 
     def __post_init__(self):
         if self.solver not in ("iterate", "policy"):
@@ -191,40 +173,54 @@ class PlanConfig:
                                                and self.max_segment is not None):
             raise ValueError(f"k_nearest must be None or an integer >= 1, with max_segment set, "
                              f"got {self.k_nearest}")
-        if self.cleanup is not None and not (isinstance(self.cleanup, (int, float))
-                                             and self.cleanup > 0 and np.isfinite(self.cleanup)):
-            raise ValueError(f"cleanup must be None or a number > 0, got {self.cleanup}")
-        if self.commit and self.cleanup is None:
-            raise ValueError("commit needs cleanup, the multiple m of the predicted steps that "
-                             "a waypoint is followed for")
+        m = self.deadline_factor
+        if m is not None and not (isinstance(m, (int, float)) and m > 0 and np.isfinite(m)):
+            raise ValueError(f"deadline_factor must be None or a number > 0, got {m}")
+        if self.commit and m is None:
+            raise ValueError("commit needs deadline_factor, the multiple m of the predicted "
+                             "steps that a waypoint is followed for")
 
     def trust(self, gamma):
-        """The cut-off on V_{s'}(s) of a trusted pair, gamma^k_max (None without k_max:
-        every pair is trusted, as in the paper)."""
+        """The cut-off gamma^k_max on V_{s'}(s) of a usable pair (None without k_max:
+        every pair is usable, as in the paper)."""
         return None if self.max_segment is None else gamma ** self.max_segment
 
 
 class Planner:
     """Algorithm 2: pre-plan over the waypoints W, then act by re-planning at every step.
 
-    The agent's training decides between Eq. 7 (`clipped`, with the target networks) and
-    Eq. 3; `plan` (a PlanConfig, default the paper's planner) chooses the rest: the
-    solver ("iterate" as in the paper, or "policy"), `bounds` (project R onto the bounds
-    that V and the reward range `reward_range = (r_lo, r_hi)` imply, `reward_bounds`),
-    `max_segment` k_max (trust only pairs with V >= gamma^k_max) and `pessimistic` (the
-    online and target networks as an ensemble of two, aggregated by the min, in
-    pre-planning and acting; see `solve`). `preplanned` may give
-    `pair_values(agent, W, W)` already computed (with targets; with `trust`, it must hold
-    every pair this planner reads), so that several variants share one pre-plan. With a
-    cut-off, R, R' and Q' run only on the pairs that can be selected (`pair_values`'
-    `trust`), in the pre-plan and in acting. `cleanup` removes,
-    while acting, the edges that fail (`_clean_up`); it needs `delta`, the reach test's
-    scale (`gcplan.reached`).
+    The default planner, PlanConfig(bounds=True, max_segment=20, pessimistic=True)
+    (run.PLANNERS' "bounds+cutoff+pessimistic"), takes these steps.
+    Pre-plan (`__init__`):
+      1. the pair values of W x W (`pairs`, `pair_values`): for every pair (w, w')
+         a = pi_{w'}(w), V_{w'}(w), R_{w'}(w) and the target networks' V', R';
+      2. R and R' projected onto the bounds that V, V' and the reward range imply
+         (`reward_bounds`);
+      3. the usable pairs: V_{w'}(w) >= gamma^20, a row with none keeping all (`usable`);
+         R, V' and R' run only there;
+      4. V(w) for every w in W, the pessimistic DP on the usable pairs (`solve`),
+         V(w) = max_{w'} min(R, R')_{w'}(w) + min(V_{w'}(w) V(w'), V'_{w'}(w) V(w')).
+    Get an action (`act`), at every step, from the state s:
+      5. the pair values of s x W (`next_waypoint`);
+      6. s_next = argmax over the usable w of min(R, R')_w(s) + min(V_w(s) V(w), V'_w(s) V(w)),
+         step 4's backup at s (`backups`, `plan_step`);
+      7. return pi_{s_next}(s), the action a of the pair (s, s_next).
+
+    The other variants of `plan` (a PlanConfig; default the paper's planner): an agent
+    trained with Eq. 6's clipped target (`clipped`) plans by Eq. 7 unless `pessimistic`,
+    one without by Eq. 3; solver="policy" solves step 4 by policy iteration;
+    without `bounds` no step 2, without `max_segment` every pair is usable, `k_nearest`
+    keeps the k nearest of each row's usable pairs. `preplanned`: step 1 done already
+    (`pair_values(agent, W, W)` with targets, holding every pair this planner reads),
+    shared between variants; `all_pairs`: every network on every pair, as a reference.
+    `delta`: the reach test's scale (`gcplan.reached`) for the planners that follow
+    segments (`CleanupPlanner`, exact.DiagnosticPlanner).
     """
 
     def __init__(self, agent, waypoints, reward_range=None, plan=None, preplanned=None,
                  chunk_pairs=4096, all_pairs=False, delta=None):
-        self.agent, self.chunk_pairs = agent, chunk_pairs
+        self.agent, self.chunk_pairs, self.all_pairs = agent, chunk_pairs, all_pairs
+        self.delta = delta
         self.plan = plan = PlanConfig() if plan is None else plan
         self.gamma, self.targets = agent.cfg.gamma, agent.cfg.clipped
         if plan.bounds and reward_range is None:
@@ -232,39 +228,27 @@ class Planner:
         if plan.pessimistic and not self.targets:
             raise ValueError("the pessimistic planner needs an agent trained with the target "
                              "networks (clipped=True)")
+        if plan.deadline_factor is not None:
+            raise ValueError("this planner does not clean up failed edges: the plan's "
+                             "deadline_factor is CleanupPlanner's (make_planner)")
         if getattr(agent, "R", None) is None:
             raise ValueError("the planner needs a goal-conditioned agent with an R-network, "
                              "not the standard-RL baseline")
         self.reward_range = reward_range if plan.bounds else None
         self.W = self._states("waypoints", waypoints)
         self.trust = plan.trust(self.gamma)
-        self.all_pairs = all_pairs
-        if plan.cleanup is not None and delta is None:
-            raise ValueError("the cleanup needs delta, the scale of the reach test")
-        self.delta = delta
         if preplanned is None:
             pv = self.pairs(self.W, self.targets)
         else:
             pv = self._project({k: np.array(x) for k, x in preplanned.items()})
             if "usable" in pv:  # made with a cut-off: are R, V', R' there wherever this one reads?
-                reads = True if self.trust is None else usable_pairs(pv["V"] >= self.trust)
-                if np.any(reads & ~pv["usable"]):
+                reads = self.usable(pv)
+                if np.any((True if reads is None else reads) & ~pv["usable"]):
                     raise ValueError("the pre-plan holds R, V' and R' only on the pairs of "
                                      "another cut-off (pair_values' trust): this planner "
                                      "would read pairs it lacks")
-        # the edges the cleanup dropped, and how many
-        self.removed = None if plan.cleanup is None else np.zeros((len(self.W),) * 2, bool)
-        self.cleanups = 0
         self._solve(pv)
-        self._preplan = pv if plan.cleanup is not None else None  # kept to re-solve
         self.start_episode()
-
-    def _solve(self, pv):
-        """Algorithm 2's pre-plan: V(w) for every waypoint (`solve`) on the trusted edges."""
-        targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
-        self.v, self.info = solve(pv["R"], pv["V"], *targets, edges=self._edges(pv),
-                                  solver=self.plan.solver, pessimistic=self.plan.pessimistic,
-                                  return_info=True)
 
     def _states(self, name, S):
         """S as a non-empty (n, state_dim) float32 array of finite states, else a ValueError."""
@@ -277,9 +261,9 @@ class Planner:
         return S
 
     def pairs(self, S, targets):
-        """pair_values of the states S against the waypoints, R projected onto its bounds;
-        with a cut-off k_max, R, V' and R' only on the pairs that can be selected (unless
-        `all_pairs`, which runs every network on every pair, as a reference)."""
+        """Steps 1-2 (5 for a state): pair_values of the states S against W, R projected
+        onto its bounds; with a cut-off, R, V' and R' only on the usable pairs (unless
+        `all_pairs`)."""
         trust = None if self.all_pairs else self.trust
         return self._project(pair_values(self.agent, S, self.W, targets, self.chunk_pairs, trust))
 
@@ -292,93 +276,46 @@ class Planner:
                     np.clip(pv[r], lower, upper, out=pv[r])
         return pv
 
-    def trusted(self, pv):
-        """The pairs short enough to trust, V >= gamma^k_max (None: all of them); with
-        `k_nearest`, of each row's usable pairs (`usable_pairs`) only the k of largest V,
-        ties kept (SGM's k-nearest edges: the graph stays sparse where states crowd)."""
+    def usable(self, pv):
+        """Step 3: the usable pairs of the pair values pv (None: every pair), V >= gamma^k_max,
+        a row with none keeping all (`usable_pairs`); with `k_nearest`, of those only the k
+        of largest V in each row, ties kept (SGM: the graph stays sparse where states crowd)."""
         if self.trust is None:
             return None
-        edges = pv["usable"] if "usable" in pv else pv["V"] >= self.trust
+        usable = usable_pairs(pv["V"] >= self.trust)
         k = self.plan.k_nearest
-        if k is None or k >= edges.shape[1]:
-            return edges  # `solve` and `backups` add the rows without a trusted pair
-        usable = usable_pairs(edges)
+        if k is None or k >= usable.shape[1]:
+            return usable
         V = np.where(usable, pv["V"], -np.inf)
         kth = np.partition(V, -k, axis=1)[:, [-k]]  # the k-th largest V of each row
         return usable & (V >= kth)
 
+    def _solve(self, pv):
+        """Step 4: V(w) for every waypoint (`solve`) on the usable pairs of the pre-plan pv."""
+        targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
+        self.v, self.info = solve(pv["R"], pv["V"], *targets, usable=self.usable(pv),
+                                  solver=self.plan.solver, pessimistic=self.plan.pessimistic,
+                                  return_info=True)
+
     def next_waypoint(self, s, evaluate=False):
-        """Algorithm 2's s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the trusted
-        waypoints (the selecting backups of `backups`); returns its index, its value (the
+        """Steps 5-6: s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the usable
+        waypoints (the selecting backup of `backups`); returns its index, its value (the
         evaluating backup at it) and the pair values of s. The target networks run only
         where they are needed."""
         targets = self.targets and (evaluate or self.plan.pessimistic)
         pv = self.pairs(self._states("the state", np.reshape(s, (1, -1))), targets)
         select, evaluation = backups(pv["R"], pv["V"], pv.get("R_target"), pv.get("V_target"),
-                                     self.plan.pessimistic, self._edges(pv, nearest=True))
+                                     self.plan.pessimistic, self.usable(pv))
         j, value = plan_step(select, evaluation, self.v)
         return int(j[0]), float(value[0]), pv
 
     def act(self, s):
-        """s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s'); return pi_{s_next}(s). With
-        `commit`, the waypoint chosen is followed, without re-planning, until it is reached
-        or its deadline (`_clean_up`) has passed."""
-        if self.plan.commit and self._following(s):
-            self._step += 1
-            return self.agent.act(s, self.W[self._commit[0]])
+        """Steps 5-7: pi_{s_next}(s) for s_next = `next_waypoint`(s)."""
         j, _, pv = self.next_waypoint(s)
-        if self.plan.cleanup is not None:
-            j, pv = self._clean_up(s, j, pv)
         return int(pv["a"][0, j])
 
-    def _following(self, s):
-        """Whether the waypoint pursued is neither reached nor past its deadline."""
-        c = self._commit
-        return c is not None and self._step < c[2] and not reached(s, self.W[c[0]], self.delta)
-
     def start_episode(self):
-        """A new episode begins: no waypoint is being pursued."""
-        self._commit = None  # (j pursued, i the waypoint it is pursued from, deadline step)
-        self._step = 0
-
-    def _edges(self, pv, nearest=False):
-        """The usable pairs (`trusted`, `usable_pairs`; None: all) without the edges the
-        cleanup removed: those of the waypoints or, with `nearest`, for a state's pair
-        values the edges of the waypoint nearest to it (the largest V_w(s)). A row whose
-        usable pairs were all removed keeps them: it needs a next waypoint, and the
-        other pairs' values were never computed (`pair_values`' trust)."""
-        edges = self.trusted(pv)
-        if not self.cleanups:
-            return edges
-        usable = np.ones(pv["V"].shape, bool) if edges is None else usable_pairs(edges)
-        removed = self.removed[_nearest(pv)] if nearest else self.removed
-        return usable_pairs(usable & ~removed, fallback=usable)
-
-    def _clean_up(self, s, j, pv):
-        """SGM's cleanup, with Algorithm 2's re-planning at every step. Selecting w_j starts
-        pursuing it from w_i, the waypoint nearest to s (largest V_{w_i}(s)), with a
-        deadline of m log_gamma V_{w_j}(s) steps: m times the steps the agent predicts
-        (m = plan.cleanup). Reaching w_j starts anew, selecting another waypoint ends it
-        (with `commit`, only reaching it or the deadline). If w_j is still selected (with
-        `commit`: followed) at the deadline and not reached, the edge (w_i, w_j) has
-        failed: it is removed, V(w) re-solved without it, and s plans again. Removed
-        edges stay removed for the planner's later episodes, too."""
-        step, commit = self._step, self._commit
-        self._step += 1
-        unreached = commit is not None and not reached(s, self.W[commit[0]], self.delta)
-        pursued = unreached and commit[0] == j
-        if unreached and step >= commit[2] and (pursued or self.plan.commit):
-            if not self.removed[commit[1], commit[0]]:  # else kept as a row's last edge
-                self.removed[commit[1], commit[0]] = True
-                self.cleanups += 1
-                self._solve(self._preplan)
-                j, _, pv = self.next_waypoint(s)
-            pursued = False
-        if not pursued:
-            V = float(pv["V"][0, j])
-            steps = np.log(V) / np.log(self.gamma) if V > 0 else np.inf
-            self._commit = (j, int(_nearest(pv)[0]), step + np.ceil(self.plan.cleanup * steps))
-        return j, pv
+        """A new episode begins (Algorithm 2 carries nothing from step to step)."""
 
     def value(self, s):
         """The planner's estimate V(s) of the external discounted return from s: one
@@ -403,15 +340,117 @@ def plan_episode(env, planner, seed):
     return total, discounted, estimate
 
 
+# ---- beyond the paper: SGM's cleanup of failed edges while acting ----------------------
+
+class Pursuit(NamedTuple):
+    """The waypoint w_j pursued, from w_i, until step `deadline` of the episode."""
+    waypoint: int    # j
+    origin: int      # i, the waypoint nearest to s when w_j was chosen: the edge (w_i, w_j)
+    deadline: float  # the step at which an unreached w_j has failed
+
+
+class CleanupPlanner(Planner):
+    """Algorithm 2 with SGM's cleanup of failed edges while acting (re-planning at every step).
+
+    Choosing w_j at s starts its `pursuit` from w_i, the waypoint nearest to s (largest
+    V_{w_i}(s)), with the deadline m log_gamma V_{w_j}(s) steps later: m times the steps
+    the agent predicts (m = plan.deadline_factor). Reaching w_j or choosing another waypoint
+    ends the pursuit; with `commit`, only reaching w_j or the deadline does, and pi_{w_j}
+    acts until then without re-planning. If w_j is still pursued and unreached at the
+    deadline, the edge (w_i, w_j) has failed: it is removed (`remove`), V(w) re-solved
+    without it, and s plans again. Removed edges stay removed in later episodes; each row
+    keeps its last usable pair. Needs `delta`, the reach test's scale (`gcplan.reached`)."""
+
+    def __init__(self, agent, waypoints, reward_range, plan, delta=None, **kw):
+        if delta is None:
+            raise ValueError("the cleanup needs delta, the scale of the reach test")
+        self.cleanups = 0  # the edges removed so far
+        algorithm2 = replace(plan, deadline_factor=None, commit=False)  # Planner refuses these
+        super().__init__(agent, waypoints, reward_range, algorithm2, delta=delta, **kw)
+        self.plan = plan
+        self.removed = np.zeros((len(self.W),) * 2, bool)  # removed[i, j]: the edge (w_i, w_j)
+
+    def _solve(self, pv):
+        self.preplan = pv  # the pre-plan's pair values, kept to solve again after a removal
+        super()._solve(pv)
+
+    def usable(self, pv):
+        """The usable pairs without the removed edges: for the pre-plan (W x W) those of
+        each row's waypoint, for a state (1 x W) those of its nearest waypoint (for N = 1
+        the same); a row whose usable pairs were all removed keeps them: it needs a next
+        waypoint, and the other pairs' values were never computed (`pair_values`' trust)."""
+        usable = super().usable(pv)
+        if not self.cleanups:
+            return usable
+        usable = np.ones(pv["V"].shape, bool) if usable is None else usable
+        removed = self.removed if len(usable) == len(self.W) else self.removed[_nearest(pv)]
+        return usable_pairs(usable & ~removed, fallback=usable)
+
+    def remove(self, i, j):
+        """Remove the edges (w_i, w_j) (indices, or index arrays as removed[i, j] takes them)
+        and, if any was not removed yet, solve V(w) again without them; returns how many
+        were new."""
+        self.removed[i, j] = True
+        new = int(np.count_nonzero(self.removed)) - self.cleanups
+        if new:
+            self.cleanups += new
+            self._solve(self.preplan)
+        return new
+
+    def start_episode(self):
+        """A new episode begins: no waypoint is pursued, at step 0."""
+        self.pursuit, self.steps = None, 0
+
+    def act(self, s):
+        """pi_{s_next}(s) for Algorithm 2's s_next after the cleanup (`_clean_up`); with
+        `commit`, pi_{w_j}(s) for the waypoint pursued until reached or its deadline."""
+        if self.plan.commit and self._following(s):
+            self.steps += 1
+            return self.agent.act(s, self.W[self.pursuit.waypoint])
+        j, _, pv = self.next_waypoint(s)
+        j, pv = self._clean_up(s, j, pv)
+        return int(pv["a"][0, j])
+
+    def _following(self, s):
+        """Whether the waypoint pursued is neither reached nor past its deadline."""
+        p = self.pursuit
+        return (p is not None and self.steps < p.deadline
+                and not reached(s, self.W[p.waypoint], self.delta))
+
+    def _clean_up(self, s, j, pv):
+        """The pursuit after choosing w_j at s, and w_j again if its edge failed here."""
+        step, p = self.steps, self.pursuit
+        self.steps += 1
+        unreached = p is not None and not reached(s, self.W[p.waypoint], self.delta)
+        pursued = unreached and p.waypoint == j
+        if unreached and step >= p.deadline and (pursued or self.plan.commit):
+            if self.remove(p.origin, p.waypoint):  # else kept as a row's last edge
+                j, _, pv = self.next_waypoint(s)
+            pursued = False
+        if not pursued:
+            V = float(pv["V"][0, j])
+            predicted = np.log(V) / np.log(self.gamma) if V > 0 else np.inf  # log_gamma V_{w_j}(s)
+            self.pursuit = Pursuit(j, int(_nearest(pv)[0]),
+                                   step + np.ceil(self.plan.deadline_factor * predicted))
+        return j, pv
+
+
+def make_planner(agent, waypoints, reward_range=None, plan=None, **kw):
+    """The planner of the variant `plan` (the arguments of Planner): a CleanupPlanner if
+    the plan cleans up failed edges (a deadline_factor), else a Planner."""
+    cleans_up = plan is not None and plan.deadline_factor is not None
+    return (CleanupPlanner if cleans_up else Planner)(agent, waypoints, reward_range, plan, **kw)
+
+
 # ---- beyond the paper: the generalised backup, and the speed tricks ---------------------
 
-def usable_pairs(edges, fallback=True):
-    """The trusted pairs `edges`, except that a row with no trusted pair keeps all of its
-    pairs (a waypoint must always have a next one), or those of `fallback` if given."""
-    return edges | (fallback & ~edges.any(axis=-1, keepdims=True))
+def usable_pairs(pairs, fallback=True):
+    """The pairs `pairs` (boolean), except that a row with none keeps all of its pairs (a
+    waypoint must always have a next one), or those of `fallback` if given."""
+    return pairs | (fallback & ~pairs.any(axis=-1, keepdims=True))
 
 
-def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
+def backups(R, V, R_target=None, V_target=None, pessimistic=False, usable=None):
     """(select, evaluate), each a backup (R_b, V_lo, V_hi) whose value at v is
     R_b[i, j] + V_b[i, j] v[j] with V_b = V_lo where v[j] >= 0 and V_hi where v[j] < 0:
     the lowest backup over V in [V_lo, V_hi]. j* = argmax_j of `select` is the next
@@ -419,7 +458,7 @@ def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
     (R, V, V), evaluate (min(R, R'), min(V, V'), min(V, V')); the pessimistic ensemble:
     (min(R, R'), min(V, V'), max(V, V')) for both, since with a shared R
     min(R + V v, R + V' v) = R + min(V v, V' v) (see `solve`).
-    Pairs outside `edges` (with `usable_pairs`) get R = -inf, V = 0 in `select`: never chosen."""
+    Pairs outside `usable` (with `usable_pairs`) get R = -inf, V = 0 in `select`: never chosen."""
     select = evaluate = (R, V, V)
     if R_target is not None:
         R_low, V_low = np.minimum(R, R_target), np.minimum(V, V_target)
@@ -427,8 +466,8 @@ def backups(R, V, R_target=None, V_target=None, pessimistic=False, edges=None):
             select = evaluate = (R_low, V_low, np.maximum(V, V_target))
         else:
             evaluate = (R_low, V_low, V_low)
-    if edges is not None:  # the pairs outside are never chosen, whatever (NaN) they hold
-        usable = usable_pairs(edges)
+    if usable is not None:  # the pairs outside are never chosen, whatever (NaN) they hold
+        usable = usable_pairs(usable)
         select = (np.where(usable, select[0], -np.inf),
                   *(V_b if V_b is V else np.where(usable, V_b, 0.0) for V_b in select[1:]))
     if R_target is None or pessimistic:
@@ -481,12 +520,13 @@ def _value_iteration(select, evaluate, tol, max_iters, v=None):
     """v <- backup of `evaluate` at j* = the argmax of `select`'s (Eq. 3 / Eq. 7), from v
     (default 0). Where one backup both selects and evaluates (Eq. 3, the pessimistic
     one), a contraction, the sweeps skip the pairs that can no longer be selected
-    (`_selectable`): the same iterates, one value per row being the best score."""
+    (`_candidates`): the same iterates, one value per row being the best score."""
     v = np.zeros(len(select[0])) if v is None else v  # float64: float32 cannot resolve tol
     c = _contraction(select) if evaluate is select else None
-    pairs, pruned_at, direction, change = None, np.inf, 0, np.inf
+    candidates, pruned_at, direction, change = None, np.inf, 0, np.inf
     for it in range(1, max_iters + 1):
-        v_new = plan_step(select, evaluate, v)[1] if pairs is None else _best_scores(pairs, v)
+        v_new = (plan_step(select, evaluate, v)[1] if candidates is None
+                 else _best_scores(candidates, v))
         if it == 1:  # T is monotone: if T v >= v once, the iterates rise ever after
             direction = 1 if np.all(v_new >= v) else -1 if np.all(v_new <= v) else 0
         change = float(np.max(np.abs(v_new - v)))
@@ -494,37 +534,38 @@ def _value_iteration(select, evaluate, tol, max_iters, v=None):
         if change <= tol:
             return v, {"iterations": it, "converged": True, "change": change}
         if c is not None and change <= pruned_at / 2:  # each prune halves the distance bound
-            pairs, pruned_at = _selectable(select, pairs, v, c / (1 - c) * change, direction), change
+            candidates = _candidates(select, candidates, v, c / (1 - c) * change, direction)
+            pruned_at = change
     return v, {"iterations": max_iters, "converged": False, "change": change}
 
 
 def _contraction(select):
-    """The contraction factor c = max V_hi over the selectable pairs (R_b > -inf) of a
+    """The contraction factor c = max V_hi over the usable pairs (R_b > -inf) of a
     backup that selects and evaluates: |T u - T w| <= c |u - w| in the sup norm."""
     c = float(np.max(select[2][select[0] > -np.inf]))
     return c if c < 1 else None
 
 
-def _best_scores(pairs, v):
-    """One sweep of Eq. 3 (or the pessimistic backup) on the selectable pairs (rows,
-    cols, starts, backup): for every row i, max_j R_b[i, j] + V_b[i, j] v[j] over its
-    pairs, which is the backup at j*."""
-    _, cols, starts, backup = pairs
+def _best_scores(candidates, v):
+    """One sweep of Eq. 3 (or the pessimistic backup) on the candidate pairs (rows,
+    cols, starts, backup) of `_candidates`: for every row i, max_j R_b[i, j] + V_b[i, j] v[j]
+    over its candidates, which is the backup at j*."""
+    _, cols, starts, backup = candidates
     return np.maximum.reduceat(_scores(backup, v, cols), starts)
 
 
-def _selectable(select, pairs, v, r, direction, block=64):
-    """Value iteration's action elimination (MacQueen, 1967): the pairs (i, j), of `pairs`
-    (None: all), that a later sweep can still select. With contraction factor c every
-    later iterate lies within r = c/(1-c) |v - v_prev| of the fixed point, so within 2r
-    of v; if the iteration rises (direction 1), between v and v + r; if it falls,
-    between v - r and v. A score R_b + V_b v[j] grows with v[j], so j can win row i only
-    if its score at the upper end reaches the row's best score at the lower end. Returns
-    (rows, cols, starts, the backup on them): the pairs flat, row by row, each row's
-    first at `starts`; every row keeps its best pair."""
+def _candidates(select, candidates, v, r, direction, block=64):
+    """Value iteration's action elimination (MacQueen, 1967): the candidates, the pairs
+    (i, j) of `candidates` (None: all) that a later sweep can still select. With
+    contraction factor c every later iterate lies within r = c/(1-c) |v - v_prev| of the
+    fixed point, so within 2r of v; if the iteration rises (direction 1), between v and
+    v + r; if it falls, between v - r and v. A score R_b + V_b v[j] grows with v[j], so j
+    can win row i only if its score at the upper end reaches the row's best score at the
+    lower end. Returns (rows, cols, starts, the backup on them): the pairs flat, row by
+    row, each row's first at `starts`; every row keeps its best pair."""
     r = r * (1 if direction else 2) + 1e-9 * max(1.0, float(np.max(np.abs(v))))  # + rounding
     lo, hi = v - (r if direction <= 0 else 0.0), v + (r if direction >= 0 else 0.0)
-    if pairs is None:  # all pairs, a block of rows at a time
+    if candidates is None:  # all pairs, a block of rows at a time
         n = len(v)
         keep = np.empty(select[0].shape, bool)
         for i in range(0, n, block):
@@ -534,7 +575,7 @@ def _selectable(select, pairs, v, r, direction, block=64):
         rows, cols = np.nonzero(keep)
         backup = _take(select, (rows, cols))
     else:
-        rows, cols, starts, backup = pairs
+        rows, cols, starts, backup = candidates
         best_lo = np.maximum.reduceat(_scores(backup, lo, cols), starts)
         keep = _scores(backup, hi, cols) >= best_lo[rows]
         rows, cols, backup = rows[keep], cols[keep], _take(backup, keep)

@@ -49,12 +49,11 @@ import gymnasium as gym
 import numpy as np
 
 from gcplan import (CALIBRATION_K, Agent, AgentConfig, distance_calibration, dqn_episode,
-                    dqn_evaluate, gc_evaluate, goal_episode, goal_scale, reached, sample_goal)
-from exact import decomposition
+                    dqn_evaluate, gc_evaluate, goal_episode, goal_scale)
+from exact import best_gc_return, decomposition
 from mlp import atomic_write
-from planner import PlanConfig, Planner, pair_values, plan_episode
+from planner import PlanConfig, make_planner, pair_values, plan_episode
 from replay import ReplayBuffer, farthest_points
-
 
 class _Envs(dict):
     def __missing__(self, name):  # any other gymnasium id runs under its own name
@@ -62,6 +61,8 @@ class _Envs(dict):
 
 
 ENVS = _Envs(cartpole="CartPole-v1", mountaincar="MountainCar-v0")
+
+
 METRICS = ("gc_return", "external_return", "gc_value_true", "gc_value_est",
            "ext_value_true", "ext_value_est", "calib_rank")
 
@@ -90,26 +91,49 @@ class Experiment:
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
     exact: bool = False          # MountainCar: the planner's decomposition against exact values
 
+    def __post_init__(self):
+        """Refuse settings that would silently mean something else (flags named as on the
+        command line)."""
+        for name in ("steps", "eval_every", "waypoints", "plan_episodes", "gc_episodes", "critics"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+        if self.her_window < 0 or self.spread < 0 or not 0 <= self.random_goals <= 1:
+            raise ValueError("--her-window and --spread must not be negative, "
+                             "--random-goals must lie in [0, 1]")
+        if self.jobs < 0:
+            raise ValueError(f"--jobs must not be negative, got {self.jobs}")
+        if self.eval_every > self.steps:
+            raise ValueError(f"--eval-every ({self.eval_every}) is larger than --steps ({self.steps})")
+        if self.exact and ENVS[self.env] != "MountainCar-v0":
+            raise ValueError(f"--exact needs MountainCar (its exact references), not {ENVS[self.env]}")
+
 
 # What `planner` trains with beyond the paper: the configuration measured best on CartPole
 # (RESULTS.md): half of the goals frontier goals, goal chaining, and a quarter of the
 # minibatch goals drawn uniformly from the buffer (HER's window stays the paper's K = 10).
 BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
+
+
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper).
 PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0, critics=1,
              planner="paper")
+
+
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
     # MountainCar keeps the paper's training until BEYOND is measured there (RESULTS.md)
     "mountaincar": dict(steps=100_000, eval_every=10_000, seeds=3),
 }
+
+
 QUICK = dict(steps=600, eval_every=300, seeds=2, waypoints=40, plan_episodes=2,
              gc_episodes=10, hidden=(32, 32), oracle_goals=0)
+
 
 PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
     "paper": PlanConfig(),                                 # Eq. 7, iterated, as in the paper
     "bounds": PlanConfig(bounds=True),                     # + R projected onto its bounds
-    "bounds+cutoff": PlanConfig(bounds=True, max_segment=20),          # + trusted pairs only
+    "bounds+cutoff": PlanConfig(bounds=True, max_segment=20),          # + pairs with V >= gamma^20 only
     "bounds+cutoff+policy": PlanConfig(bounds=True, max_segment=20,
                                        solver="policy"),   # + Eq. 7 by policy iteration
     "bounds+cutoff+pessimistic": PlanConfig(bounds=True, max_segment=20,
@@ -117,64 +141,14 @@ PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
     "bounds+cutoff+pessimistic+knn": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
                                                 k_nearest=10),  # + 10 nearest edges (SGM)
     "bounds+cutoff+pessimistic+cleanup": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
-                                                    cleanup=2.0),  # + failed edges dropped (SGM)
+                                                    deadline_factor=2.0),  # + failed edges dropped (SGM)
     "bounds+cutoff+pessimistic+cleanup+commit": PlanConfig(
-        bounds=True, max_segment=20, pessimistic=True, cleanup=2.0,
+        bounds=True, max_segment=20, pessimistic=True, deadline_factor=2.0,
         commit=True),  # + a waypoint followed until reached or failed, as SGM executes a plan
 }
 
-# ---- one seed ------------------------------------------------------------------------
 
-def beyond_paper(s):
-    """Whether `planner` trains or plans differently from the paper in the experiment s."""
-    return (s.goals != "local" or s.chain or s.her_window != 10 or s.random_goals > 0
-            or s.spread > 0 or s.critics > 1)
-
-
-def methods_of(s):
-    """The methods trained in the experiment s (Sec. 4.2, and Sec. 4.3 with --bias); with
-    options beyond the paper also `planner_paper`, the paper's exact setting."""
-    beyond = beyond_paper(s)
-    return (["planner", "dqn"] + (["planner_noclip"] if s.bias else [])
-            + (["planner_paper"] if beyond else []))
-
-
-def run_method(spec):
-    """Train and evaluate one method for one seed, saving a goal-conditioned agent;
-    returns the metric rows {seed, method, step, metric, value}. Deterministic in the
-    seed: spec = {"settings": asdict(Experiment), "seed": int, "method": str, "out": folder}."""
-    s, seed = Experiment(**spec["settings"]), spec["seed"]
-    delta = goal_scale(gym.make(ENVS[s.env]), np.random.default_rng([seed, 0]),
-                       AgentConfig().delta_steps)
-    return train_method(spec["method"], s, seed, delta, spec["out"])
-
-
-def run_seed(spec):
-    """Every method of one seed, one after the other: spec as for `run_method`, without
-    "method". The experiment runs the (seed, method) pairs in parallel instead."""
-    return [row for method in methods_of(Experiment(**spec["settings"]))
-            for row in run_method({**spec, "method": method})]
-
-
-def make_config(s, method):
-    """The AgentConfig of `method` in the experiment s: how it trains (Algorithm 1).
-    `planner_paper` trains as in the paper (its goals and HER window), `dqn` its one Q."""
-    if method == "planner_paper":
-        return AgentConfig(hidden=tuple(s.hidden))
-    return AgentConfig(hidden=tuple(s.hidden), clipped=method != "planner_noclip", goals=s.goals,
-                       goal_chain=s.chain, her_k=s.her_window or None,
-                       random_goal_p=s.random_goals, critics=1 if method == "dqn" else s.critics)
-
-
-def plan_config(s, method):
-    """How `method`'s agent plans (Algorithm 2) in the experiment s: the variant
-    s.planner, the paper's planner for `planner_paper`; without target networks
-    (`planner_noclip`) the pessimistic backup has no second member and is left out."""
-    if method == "planner_paper":
-        return PLANNERS["paper"]
-    plan = PLANNERS[s.planner]
-    return replace(plan, pessimistic=False) if method == "planner_noclip" else plan
-
+# ---- Algorithm 1's loop and the evaluation of Sec. 4 ---------------------------------
 
 def train_method(method, s, seed, delta, out):
     """Train one method for s.steps environment steps, evaluating every s.eval_every."""
@@ -274,19 +248,6 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     return results, waypoints
 
 
-def plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta, preplanned=None):
-    """Algorithm 2 with the planner variant `plan`: the pre-plan over the waypoints, then
-    one episode per seed, re-planning at every step (`plan_episode`). Returns the planner,
-    the episodes' (return, discounted return, V(s0)) and the seconds of the pre-plan."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
-        t = time.perf_counter()
-        planner = Planner(agent, waypoints, reward_range, plan, preplanned=preplanned, delta=delta)
-        preplan = time.perf_counter() - t
-        runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
-    return planner, runs, preplan
-
-
 def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, delta):
     """Waypoint planning (Algorithm 2) with the planner variant `plan`: one episode per
     seed, re-planning at every step (Sec. 4.2). Mean return, the discounted return and
@@ -296,7 +257,7 @@ def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
     t = time.perf_counter()
     planner, runs, _ = plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta,
                                      preplanned)
-    cleanups = {} if plan.cleanup is None else {"plan_cleanups": float(planner.cleanups)}
+    cleanups = {} if plan.deadline_factor is None else {"plan_cleanups": float(planner.cleanups)}
     return {"external_return": float(runs[:, 0].mean()), "ext_value_true": float(runs[:, 1].mean()),
             "ext_value_est": float(runs[:, 2].mean()),
             "plan_converged": float(planner.info["converged"]),
@@ -304,46 +265,134 @@ def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
             "plan_seconds": time.perf_counter() - t, **cleanups}
 
 
-def cartpole_step(env, states, action):
-    """CartPole-v1's dynamics (gymnasium's Euler step, its constants read from `env`) for
-    an (n, 4) float64 batch of states and one action: (next states, terminated)."""
-    u = env.unwrapped
-    x, x_dot, theta, theta_dot = states.T
-    force = u.force_mag if action == 1 else -u.force_mag
-    cos, sin = np.cos(theta), np.sin(theta)
-    temp = (force + u.polemass_length * theta_dot**2 * sin) / u.total_mass
-    theta_acc = (u.gravity * sin - cos * temp) / (u.length * (4.0 / 3.0 - u.masspole * cos**2 / u.total_mass))
-    x_acc = temp - u.polemass_length * theta_acc * cos / u.total_mass
-    nxt = np.stack([x + u.tau * x_dot, x_dot + u.tau * x_acc,
-                    theta + u.tau * theta_dot, theta_dot + u.tau * theta_acc], axis=1)
-    terminated = (np.abs(nxt[:, 0]) > u.x_threshold) | (np.abs(nxt[:, 2]) > u.theta_threshold_radians)
-    return nxt, terminated
+def plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta, preplanned=None):
+    """Algorithm 2 with the planner variant `plan`: the pre-plan over the waypoints, then
+    one episode per seed, re-planning at every step (`plan_episode`). Returns the planner,
+    the episodes' (return, discounted return, V(s0)) and the seconds of the pre-plan."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
+        t = time.perf_counter()
+        planner = make_planner(agent, waypoints, reward_range, plan, preplanned=preplanned, delta=delta)
+        preplan = time.perf_counter() - t
+        runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
+    return planner, runs, preplan
 
 
-def best_gc_return(env, delta, rng, goals=200, horizon=20, gamma=0.99, d_range=(1.0, 10.0)):
-    """Beside Fig. 1a: the best possible goal-conditioned return E[gamma^T] on the paper's
-    goals (Sec. 4.1: g = s_0 + d delta z from reset states, as `gc_evaluate` draws them) on CartPole,
-    which is deterministic: for each goal, an exhaustive search over all 2^horizon
-    open-loop action sequences for the first step T at which g can be reached (0 if
-    it cannot within `horizon` steps, so this is a lower bound of the best return)."""
-    total = 0.0
-    for _ in range(goals):
-        s0, _ = env.reset(seed=int(rng.integers(2**31)))
-        g = sample_goal(np.asarray(s0, np.float32), delta, rng, d_range)
-        frontier = np.array(env.unwrapped.state, np.float64)[None]
-        for t in range(1, horizon + 1):  # breadth first: all 2^t action sequences of length t
-            frontier, ended = (np.concatenate(z) for z in zip(*(cartpole_step(env, frontier, a)
-                                                                  for a in (0, 1))))
-            if np.any(reached(frontier.astype(np.float32), g, delta)):
-                total += gamma**t
-                break
-            frontier = frontier[~ended]
-            if len(frontier) == 0:
-                break
-    return total / goals
+# ---- what each method trains and plans with ------------------------------------------
+
+def beyond_paper(s):
+    """Whether `planner` trains or plans differently from the paper in the experiment s."""
+    return (s.goals != "local" or s.chain or s.her_window != 10 or s.random_goals > 0
+            or s.spread > 0 or s.critics > 1)
 
 
-# ---- results: figures and summary ------------------------------------------------------
+def methods_of(s):
+    """The methods trained in the experiment s (Sec. 4.2, and Sec. 4.3 with --bias); with
+    options beyond the paper also `planner_paper`, the paper's exact setting."""
+    beyond = beyond_paper(s)
+    return (["planner", "dqn"] + (["planner_noclip"] if s.bias else [])
+            + (["planner_paper"] if beyond else []))
+
+
+def make_config(s, method):
+    """The AgentConfig of `method` in the experiment s: how it trains (Algorithm 1).
+    `planner_paper` trains as in the paper (its goals and HER window), `dqn` its one Q."""
+    if method == "planner_paper":
+        return AgentConfig(hidden=tuple(s.hidden))
+    return AgentConfig(hidden=tuple(s.hidden), clipped=method != "planner_noclip", goals=s.goals,
+                       goal_chain=s.chain, her_k=s.her_window or None,
+                       random_goal_p=s.random_goals, critics=1 if method == "dqn" else s.critics)
+
+
+def plan_config(s, method):
+    """How `method`'s agent plans (Algorithm 2) in the experiment s: the variant
+    s.planner, the paper's planner for `planner_paper`; without target networks
+    (`planner_noclip`) the pessimistic backup has no second member and is left out."""
+    if method == "planner_paper":
+        return PLANNERS["paper"]
+    plan = PLANNERS[s.planner]
+    return replace(plan, pessimistic=False) if method == "planner_noclip" else plan
+
+
+# ---- the experiment: every (seed, method) as a job -----------------------------------
+
+def run_experiment(s, out, scheduler=None):
+    """Run every (seed, method) job on an executor (make_executor: at most s.jobs local
+    processes, or the Dask cluster at `scheduler`; the goal-conditioned agents, which take
+    longest, first), writing metrics.csv as evaluations finish. Figures and summary.md are
+    drawn from whatever was measured, also after an interruption or failed jobs. Returns
+    the exit code: 128 + the signal if interrupted, 1 if a job failed, else 0."""
+    methods = methods_of(s)
+    order = [(seed, m) for m in sorted(methods, key=lambda m: m == "dqn") for seed in s.seeds]
+    jobs = min(s.jobs or os.cpu_count() or 1, len(order))
+    # BLAS threads per job: the cores shared among the local jobs; 1 on a cluster, whose
+    # worker runs several jobs at once. The job sets them itself (`run_job`).
+    threads = 1 if scheduler else max(1, (os.cpu_count() or 1) // jobs)
+    tasks = [{"settings": asdict(s), "seed": seed, "method": m, "out": out, "blas_threads": threads}
+             for seed, m in order]
+    stopped = []  # the signals received: the run ends as an interruption, keeping its rows
+    signals = [signal.SIGINT, signal.SIGTERM] + (  # SIGINT also where a shell had it ignored
+        [signal.SIGHUP] if signal.getsignal(signal.SIGHUP) != signal.SIG_IGN else [])  # nohup
+    handlers = {sig: signal.signal(sig, lambda signum, frame: stopped.append(signum))
+                for sig in signals}
+    try:
+        with make_executor(jobs, scheduler, threads) as pool:
+            config = {"settings": asdict(s), "seeds": list(s.seeds), "scheduler": scheduler,
+                      "jobs": None if scheduler else jobs,
+                      "blas_threads": threads,
+                      "gcplan.AgentConfig": {m: asdict(make_config(s, m)) for m in methods},
+                      "planner.PlanConfig": {m: asdict(plan_config(s, m)) for m in methods
+                                             if m != "dqn"},
+                      "versions": _versions(), "command": sys.argv, "started": time.strftime("%c")}
+            atomic_write(os.path.join(out, "config.json"), json.dumps(config, indent=2))
+            t0 = time.time()
+            failed = _run_jobs(tasks, out, pool, stopped)
+        config.update(wall_seconds=round(time.time() - t0, 1), interrupted=bool(stopped))
+        return _write_results(s, out, config, failed, stopped)
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
+def run_method(spec):
+    """Train and evaluate one method for one seed, saving a goal-conditioned agent;
+    returns the metric rows {seed, method, step, metric, value}. Deterministic in the
+    seed: spec = {"settings": asdict(Experiment), "seed": int, "method": str, "out": folder}."""
+    s, seed = Experiment(**spec["settings"]), spec["seed"]
+    delta = goal_scale(gym.make(ENVS[s.env]), np.random.default_rng([seed, 0]),
+                       AgentConfig().delta_steps)
+    return train_method(spec["method"], s, seed, delta, spec["out"])
+
+
+def run_seed(spec):
+    """Every method of one seed, one after the other: spec as for `run_method`, without
+    "method". The experiment runs the (seed, method) pairs in parallel instead."""
+    return [row for method in methods_of(Experiment(**spec["settings"]))
+            for row in run_method({**spec, "method": method})]
+
+
+def _write_results(s, out, config, failed, stopped):
+    """config.json, errors.log, the figures and summary.md from metrics.csv; the exit code."""
+    failures = [f"seed {seed} {method}: {error.strip().splitlines()[-1]}"
+                for seed, method, error in failed]
+    if failed:
+        with open(os.path.join(out, "errors.log"), "w") as log:
+            log.writelines(f"seed {seed} {method} failed:\n{error}\n" for seed, method, error in failed)
+    config["failed"] = failures
+    atomic_write(os.path.join(out, "config.json"), json.dumps(config, indent=2))
+    try:
+        text, figures = write_report(out, config)
+        print("\n" + text)
+        print(f"results in {out}: metrics.csv, config.json, summary.md, {', '.join(figures)}")
+    except ValueError:  # nothing was measured
+        print(f"\nnothing was measured; see {out}")
+    for line in failures:
+        print(f"run.py: error: {line} (traceback in {os.path.join(out, 'errors.log')})",
+              file=sys.stderr)
+    return 128 + stopped[0] if stopped else 1 if failed else 0
+
+
+# ---- results: figures and summary ----------------------------------------------------
 
 def read_metrics(path):
     """metrics.csv as a dict (method, metric) -> {seed: (steps, values)}, steps ascending.
@@ -394,6 +443,8 @@ def bootstrap_ci(values, level=0.95, resamples=10_000, seed=0):
 LABELS = {"planner": "Waypoint-based planning", "dqn": "Standard RL",
           "planner_noclip": "Waypoint-based planning, no TD3 correction",
           "planner_paper": "Waypoint-based planning, the paper's setting"}
+
+
 FIGURES = [  # file, title, y label, [(method, metric, label)]
     ("gc_return.png", "Goal-conditioned RL (Fig. 1a/1b)", "discounted goal-conditioned return",
      [("planner", "gc_return", "UVFA with TD3 correction"),
@@ -423,6 +474,12 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
     ("exploration.png", "Exploration (Sec. 5): terminal states met in training",
      "training episodes ended in a terminal state",
      [(m, "train_terminations", LABELS[m]) for m in LABELS]),
+    ("decomposition.png", "Which part of the planner fails (--exact)", "undiscounted external return",
+     [(m, f"dec_{v}_return", f"({v}) {label}") for m in ("planner", "planner_paper") for v, label in (
+         ("a", "learned values, learned pi_g"), ("b", "exact values + flag, learned pi_g"),
+         ("c", "learned values, exact controller"), ("d", "exact values + flag, exact controller"),
+         ("d_noflag", "exact, exact, no flag in W"))]
+     + [("planner", "exact_optimal_return", "optimal (grid)")]),
     ("ablation_return.png", "Planner variants on the same agents (--ablation)",
      "undiscounted external return",
      [("dqn", "external_return", LABELS["dqn"])]
@@ -432,6 +489,8 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
      [(f"planner:{v}", metric, label) for v in PLANNERS
       for metric, label in (("ext_value_true", "true"), ("ext_value_est", "estimated"))]),
 ]
+
+
 BAND = "mean over seeds; band: +-1 std, cut to the seeds' min-max"
 
 
@@ -529,16 +588,17 @@ def write_report(out, config):
     table = read_metrics(os.path.join(out, "metrics.csv"))
     if not table:
         raise ValueError(f"{os.path.join(out, 'metrics.csv')}: nothing was measured")
-    s = config["settings"]
+    s, failed = config["settings"], config.get("failed") or []
     seeds = len({seed for per_seed in table.values() for seed in per_seed})
     if "wall_seconds" not in config:  # config.json is completed only when a run ends
         status = "did not finish"
     else:
-        status = ("interrupted, " if config.get("interrupted") else "failed, "
-                  if config.get("failed") else "") + f"{config['wall_seconds'] / 60:.1f} min"
+        status = (("interrupted, " if config.get("interrupted") else "")
+                  + (f"{len(failed)} failed, " if failed else "") + f"{config['wall_seconds'] / 60:.1f} min")
     figures = draw_figures(table, out, s["env"])
-    env_id = ENVS.get(s["env"], s["env"])
-    text = f"# {env_id}: {seeds} seeds x {s['steps']} steps ({status})\n\n" + summarize(table)
+    text = f"# {ENVS[s['env']]}: {seeds} seeds x {s['steps']} steps ({status})\n\n" + summarize(table)
+    if failed:
+        text += "\nFailed jobs (tracebacks in errors.log):\n\n" + "".join(f"- {x}\n" for x in failed)
     atomic_write(os.path.join(out, "summary.md"), text)
     return text, figures
 
@@ -570,7 +630,112 @@ def _run_config(run_dir):
     return config
 
 
-# ---- command line ------------------------------------------------------------------------
+# ---- command line --------------------------------------------------------------------
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] in (["replan"], ["bench"], ["report"]):
+        return run_command(argv)
+    s, out, scheduler = parse_settings(argv)
+    return run_experiment(s, out, scheduler)
+
+
+def run_command(argv):
+    """The subcommands replan, bench and report, with their own --help."""
+    p = _Parser(prog="run.py", description="The subcommands besides running an experiment.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("replan", help="every planner variant on a run's saved agents",
+                       description=replan.__doc__.split("\n\n")[0])
+    r.add_argument("run_dir", metavar="RUN_FOLDER")
+    r.add_argument("--episodes", type=int, default=20, help="episodes per agent and variant")
+    r.add_argument("--jobs", type=int, default=0, help="parallel processes (default: cores)")
+    b = sub.add_parser("bench", help="the hot paths and the training loop",
+                       description=bench.__doc__)
+    b.add_argument("--quick", action="store_true", help="a few seconds, with a tiny network")
+    b.add_argument("--out", default="bench.json", help="the JSON file (default: bench.json)")
+    rep = sub.add_parser("report", help="redraw a run's figures and summary.md",
+                         description=report.__doc__.split("\n\n")[0])
+    rep.add_argument("run_dir", metavar="RUN_FOLDER")
+    a = p.parse_args(argv)
+    if a.command == "replan":
+        if a.episodes < 1 or a.jobs < 0:
+            raise SystemExit(_fail("replan needs --episodes >= 1 and --jobs >= 0"))
+        return replan(a.run_dir, a.episodes, a.jobs)
+    if a.command == "bench":
+        return bench(a.quick, a.out)
+    return report(a.run_dir)
+
+
+def parse_settings(argv):
+    """The Experiment from the command line: the environment's preset, then --quick, then flags;
+    the run folder (created, empty) and the Dask scheduler's address or None."""
+    p = _Parser(description=__doc__.split("\n\n")[0])
+    p.add_argument("env", help="cartpole | mountaincar | a gymnasium id, e.g. Acrobot-v1")
+    p.add_argument("--steps", type=int, help="environment steps per method and seed")
+    p.add_argument("--eval-every", type=int, help="steps between evaluations")
+    p.add_argument("--seeds", type=_seeds, help="5 (seeds 0-4), 5-9 or 3,7 (paper: 5 seeds)")
+    p.add_argument("--jobs", type=int, help="parallel processes (default: cores)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the jobs on the Dask cluster at ADDRESS (pip install distributed)")
+    p.add_argument("--waypoints", type=int, help="N, waypoints per plan (paper: 1000)")
+    p.add_argument("--plan-episodes", type=int, help="planner/baseline episodes per evaluation")
+    p.add_argument("--gc-episodes", type=int, help="goal episodes per evaluation")
+    p.add_argument("--bias", action="store_true", default=None, help="add the Sec. 4.3 study")
+    p.add_argument("--planner", choices=tuple(PLANNERS),
+                   help=f"the planner variant (default: {Experiment.planner})")
+    p.add_argument("--ablation", action="store_true", default=None,
+                   help="also evaluate every planner variant on the same agents")
+    p.add_argument("--goals", choices=("local", "frontier", "mixed"),
+                   help="goal selection of `planner` (the paper's: local)")
+    p.add_argument("--chain", action=argparse.BooleanOptionalAction, default=None,
+                   help="after reaching a goal, go on from there instead of resetting")
+    p.add_argument("--her-window", type=int, help="HER's K for `planner` (paper's setting: 10); "
+                   "0: the whole goal episode")
+    p.add_argument("--random-goals", type=float,
+                   help="share of `planner`'s minibatch goals drawn uniformly from the buffer")
+    p.add_argument("--spread", type=int, help="`planner`'s waypoints by farthest-point sampling "
+                   "from this many buffer states (0: uniform, the paper)")
+    p.add_argument("--critics", type=int, help="`planner`'s ensemble size: independent (Q, R) "
+                   "pairs, read by their lowest value (the paper: 1)")
+    p.add_argument("--exact", action="store_true", default=None,
+                   help="MountainCar: at every evaluation, the planner's decomposition against "
+                        "exact distances (exact.py; about a minute per evaluation)")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's setting alone: its goals, HER window and planner")
+    p.add_argument("--quick", action="store_true", help="a tiny run of the same code path")
+    p.add_argument("--out", help="a new or empty output folder (default runs/<env>/<time>)")
+    a = p.parse_args(argv)
+    if a.env not in ENVS and (error := _env_error(a.env)):
+        raise SystemExit(_fail(error))
+    preset = PRESETS.get(a.env, dict(steps=50_000, eval_every=10_000, seeds=3))  # the paper's
+    settings = {**preset, **(QUICK if a.quick else {}), **(PAPER if a.paper else {}),
+                **{f.name: getattr(a, f.name) for f in fields(Experiment)
+                   if getattr(a, f.name, None) is not None and f.name != "env"}}
+    if isinstance(settings["seeds"], int):  # a preset's count
+        settings["seeds"] = tuple(range(settings["seeds"]))
+    if a.eval_every is None:  # a preset's interval never exceeds the steps asked for
+        settings["eval_every"] = min(settings["eval_every"], settings.get("steps", Experiment.steps))
+    try:
+        s = Experiment(env=a.env, **settings)
+    except ValueError as e:
+        raise SystemExit(_fail(str(e)))
+    if a.scheduler is not None and find_spec("distributed") is None:
+        raise SystemExit(_fail("--scheduler needs Dask: pip install distributed"))
+    if a.out == "":
+        raise SystemExit(_fail("--out must name a folder"))
+    out = a.out or os.path.join("runs", a.env.replace("/", "_"))
+    try:
+        out = out if a.out else _new_folder(out)
+        os.makedirs(out, exist_ok=True)
+        if os.listdir(out):
+            raise SystemExit(_fail(f"output folder {out!r} is not empty: give a new one with --out"))
+        probe = os.path.join(out, ".write-test")
+        open(probe, "w").close()
+        os.remove(probe)
+    except OSError as e:
+        raise SystemExit(_fail(f"output folder {out!r} is not writable: {e.strerror or e}"))
+    return s, out, a.scheduler
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
@@ -621,89 +786,6 @@ def _env_error(name):
     return None
 
 
-def parse_settings(argv):
-    """The Experiment from the command line: the environment's preset, then --quick, then flags;
-    the run folder (created, empty) and the Dask scheduler's address or None."""
-    p = _Parser(description=__doc__.split("\n\n")[0])
-    p.add_argument("env", help="cartpole | mountaincar | a gymnasium id, e.g. Acrobot-v1")
-    p.add_argument("--steps", type=int, help="environment steps per method and seed")
-    p.add_argument("--eval-every", type=int, help="steps between evaluations")
-    p.add_argument("--seeds", type=_seeds, help="5 (seeds 0-4), 5-9 or 3,7 (paper: 5 seeds)")
-    p.add_argument("--jobs", type=int, help="parallel processes (default: cores)")
-    p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run the jobs on the Dask cluster at ADDRESS (pip install distributed)")
-    p.add_argument("--waypoints", type=int, help="N, waypoints per plan (paper: 1000)")
-    p.add_argument("--plan-episodes", type=int, help="planner/baseline episodes per evaluation")
-    p.add_argument("--gc-episodes", type=int, help="goal episodes per evaluation")
-    p.add_argument("--bias", action="store_true", default=None, help="add the Sec. 4.3 study")
-    p.add_argument("--planner", choices=tuple(PLANNERS),
-                   help=f"the planner variant (default: {Experiment.planner})")
-    p.add_argument("--ablation", action="store_true", default=None,
-                   help="also evaluate every planner variant on the same agents")
-    p.add_argument("--goals", choices=("local", "frontier", "mixed"),
-                   help="goal selection of `planner` (the paper's: local)")
-    p.add_argument("--chain", action=argparse.BooleanOptionalAction, default=None,
-                   help="after reaching a goal, go on from there instead of resetting")
-    p.add_argument("--her-window", type=int, help="HER's K for `planner` (paper's setting: 10); "
-                   "0: the whole goal episode")
-    p.add_argument("--random-goals", type=float,
-                   help="share of `planner`'s minibatch goals drawn uniformly from the buffer")
-    p.add_argument("--spread", type=int, help="`planner`'s waypoints by farthest-point sampling "
-                   "from this many buffer states (0: uniform, the paper)")
-    p.add_argument("--critics", type=int, help="`planner`'s ensemble size: independent (Q, R) "
-                   "pairs, read by their lowest value (the paper: 1)")
-    p.add_argument("--exact", action="store_true", default=None,
-                   help="MountainCar: at every evaluation, the planner's decomposition against "
-                        "exact distances (exact.py; about a minute per evaluation)")
-    p.add_argument("--paper", action="store_true",
-                   help="the paper's setting alone: its goals, HER window and planner")
-    p.add_argument("--quick", action="store_true", help="a tiny run of the same code path")
-    p.add_argument("--out", help="a new or empty output folder (default runs/<env>/<time>)")
-    a = p.parse_args(argv)
-    if a.env not in ENVS and (error := _env_error(a.env)):
-        raise SystemExit(_fail(error))
-    preset = PRESETS.get(a.env, dict(steps=50_000, eval_every=10_000, seeds=3))  # the paper's
-    s = replace(Experiment(env=a.env), **{**preset, **(QUICK if a.quick else {}),
-                                        **(PAPER if a.paper else {})})
-    given = {f.name: getattr(a, f.name) for f in fields(Experiment)
-             if getattr(a, f.name, None) is not None and f.name != "env"}
-    s = replace(s, **given)
-    if isinstance(s.seeds, int):  # a preset's count
-        s = replace(s, seeds=tuple(range(s.seeds)))
-    if a.eval_every is None:  # a preset's interval never exceeds the steps asked for
-        s = replace(s, eval_every=min(s.eval_every, s.steps))
-    for name in ("steps", "eval_every", "waypoints", "plan_episodes", "gc_episodes"):
-        if getattr(s, name) < 1:
-            raise SystemExit(_fail(f"--{name.replace('_', '-')} must be positive, got {getattr(s, name)}"))
-    if s.her_window < 0 or s.spread < 0 or not 0 <= s.random_goals <= 1:
-        raise SystemExit(_fail("--her-window and --spread must not be negative, "
-                               "--random-goals must lie in [0, 1]"))
-    if s.exact and ENVS[s.env] != "MountainCar-v0":
-        raise SystemExit(_fail(f"--exact needs MountainCar (its exact references), not {ENVS[s.env]}"))
-    if s.critics < 1:
-        raise SystemExit(_fail(f"--critics must be positive, got {s.critics}"))
-    if s.jobs < 0:
-        raise SystemExit(_fail(f"--jobs must not be negative, got {s.jobs}"))
-    if s.eval_every > s.steps:
-        raise SystemExit(_fail(f"--eval-every ({s.eval_every}) is larger than --steps ({s.steps})"))
-    if a.scheduler is not None and find_spec("distributed") is None:
-        raise SystemExit(_fail("--scheduler needs Dask: pip install distributed"))
-    if a.out == "":
-        raise SystemExit(_fail("--out must name a folder"))
-    out = a.out or os.path.join("runs", a.env.replace("/", "_"))
-    try:
-        out = out if a.out else _new_folder(out)
-        os.makedirs(out, exist_ok=True)
-        if os.listdir(out):
-            raise SystemExit(_fail(f"output folder {out!r} is not empty: give a new one with --out"))
-        probe = os.path.join(out, ".write-test")
-        open(probe, "w").close()
-        os.remove(probe)
-    except OSError as e:
-        raise SystemExit(_fail(f"output folder {out!r} is not writable: {e.strerror or e}"))
-    return s, out, a.scheduler
-
-
 def _new_folder(parent):
     """A new folder in parent named by the time, with -2, -3, ... if other runs took it."""
     os.makedirs(parent, exist_ok=True)
@@ -716,345 +798,13 @@ def _new_folder(parent):
             pass
 
 
-def _labelled(rows):
-    """The returns of one evaluation, each after the method or planner it belongs to."""
-    by_method = {}
-    for r in rows:
-        if r["metric"] in ("external_return", "gc_return"):
-            by_method.setdefault(r["method"], []).append(f"{r['metric']} {r['value']:.4g}")
-    return "; ".join(f"{method} {' '.join(values)}" for method, values in by_method.items())
+# ======================================================================================
+# Beyond the paper: tools (replan, bench, the executor's internals). Nothing above needs them
+# to be read, except that run_experiment submits its jobs through them.
+# ======================================================================================
 
 
-class Progress:
-    """One line per (seed, method) started, rewritten in place on a terminal; elsewhere a
-    line per finished evaluation."""
-
-    def __init__(self, stream=sys.stdout):
-        self.stream, self.lines, self.latest, self.drawn = stream, {}, {}, 0
-        self.tty = stream.isatty()
-
-    def update(self, key, m):
-        eta = (m["total"] - m["step"]) / max(m["sps"], 1e-9)
-        self.lines[key] = (f"seed {m['seed']}  {m['method']:<14} {m['step']:>7}/{m['total']}"
-                           f"  {m['sps']:6.0f} steps/s  ETA {eta / 60:5.1f} min  "
-                           f"{self.latest.get(key, '')}")
-        if self.tty:
-            self.stream.write("\x1b[F" * self.drawn)
-            for k in sorted(self.lines):
-                self.stream.write("\x1b[2K" + self.lines[k] + "\n")
-            self.drawn = len(self.lines)
-            self.stream.flush()
-
-    def evaluated(self, key, rows):
-        self.latest[key] = _labelled(rows)
-        if not self.tty and rows:
-            print(f"seed {key[0]}  {key[1]:<14} step {rows[0]['step']:>7}  {self.latest[key]}",
-                  file=self.stream, flush=True)
-
-
-def _versions():
-    return {"python": platform.python_version(), "numpy": np.__version__,
-            "gymnasium": gym.__version__, "matplotlib": version("matplotlib"),
-            "platform": platform.platform(), **machine()}
-
-
-def machine():
-    """The CPU and the BLAS kernel that made a result: the same seed gives the same numbers
-    only on the same kernel (an FMA kernel rounds a product differently from another)."""
-    cpu, flags = platform.processor() or "unknown", set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            info = dict((k.strip(), v.strip()) for k, v in
-                        (line.split(":", 1) for line in f.read().split("\n\n")[0].splitlines()
-                         if ":" in line))
-        cpu, flags = info.get("model name", cpu), set(info.get("flags", "").split())
-    except (OSError, ValueError):
-        pass
-    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2" if flags else "unknown"
-    return {"cpu": f"{cpu} ({isa})", "blas_kernel": blas_kernel()}
-
-
-def blas_kernel():
-    """OpenBLAS's kernel for this CPU (OPENBLAS_CORETYPE picks another), read from the
-    library NumPy loaded; "unknown" for another BLAS."""
-    corename = _openblas("get_corename")
-    if corename is None:
-        return "unknown"
-    corename.restype = ctypes.c_char_p
-    return f"OpenBLAS {corename().decode()}"
-
-
-def set_blas_threads(n):
-    """The BLAS threads of this process from now on (OpenBLAS; others keep theirs). A job
-    sets its own: a product is summed differently with another number of threads."""
-    set_threads = _openblas("set_num_threads")
-    if set_threads is not None:
-        set_threads(int(n))
-
-
-def _openblas(function):
-    """The OpenBLAS function of that name in the library NumPy loaded (its builds prefix
-    and suffix the names), or None."""
-    try:
-        with open("/proc/self/maps") as f:
-            libs = sorted({line.split()[-1] for line in f if "openblas" in line.lower()})
-    except OSError:
-        libs = []
-    for path in libs:
-        for name in (f"scipy_openblas_{function}64_", f"scipy_openblas_{function}",
-                     f"openblas_{function}64_", f"openblas_{function}"):
-            try:
-                return getattr(ctypes.CDLL(path), name)
-            except (OSError, AttributeError):
-                continue
-    return None
-
-
-def _set_blas_threads(n):
-    """BLAS threads of the processes spawned from now on (read when they import NumPy)."""
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = str(n)
-
-
-def _write_atomic(path, text):
-    """Write a file whole or not at all: a kill mid-write leaves the previous version."""
-    with open(path + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(path + ".tmp", path)
-
-
-# ---- where the jobs run: local processes or a Dask cluster ----------------------------
-
-def _worker_init(parent):
-    """A local worker process: Ctrl-C and a closed terminal are the main process's to
-    handle, and the worker ends when the main process is gone (SIGKILL, a crash), for it
-    would go on training and rewriting the run's agents after metrics.csv has stopped."""
-    for sig in (signal.SIGINT, signal.SIGHUP):
-        signal.signal(sig, signal.SIG_IGN)
-
-    def watch():
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(1)
-    threading.Thread(target=watch, daemon=True).start()
-
-
-@contextmanager
-def make_executor(jobs, scheduler=None, threads=1):
-    """A concurrent.futures.Executor for independent jobs: `jobs` fresh local processes
-    with `threads` BLAS threads each, or the Dask cluster at the address `scheduler`
-    (whose workers need this folder on their path and the run folder on a shared disk)."""
-    if scheduler:
-        import distributed  # optional (not in requirements.txt): only a cluster run needs it
-        try:
-            client = distributed.Client(scheduler, timeout=10)
-        except (OSError, ValueError) as e:
-            raise SystemExit(_fail(f"cannot reach the Dask scheduler {scheduler!r}: {e}"))
-        with client:
-            yield client.get_executor()
-        return
-    _set_blas_threads(threads)
-    with ProcessPoolExecutor(jobs, mp_context=get_context("spawn"), initializer=_worker_init,
-                             initargs=(os.getpid(),)) as pool:
-        yield pool
-
-
-# ---- one (seed, method) job, reporting through files in the run folder ------------------
-
-JOBS = ".jobs"  # the run folder's subfolder where running jobs leave rows and progress
-_job = threading.local()  # the job this thread runs (a Dask worker runs several at once)
-
-
-def _send(kind, **message):
-    """A job's new metric rows ("rows") or its progress ("progress"), from train_method."""
-    report = getattr(_job, "report", None)
-    if report is not None:
-        report(kind, message)
-
-
-class _Stopped(Exception):
-    """The run was interrupted: a job that runs on a cluster ends at its next report."""
-
-
-def _job_files(out, seed, method):
-    base = os.path.join(out, JOBS, f"seed{seed}_{method}")
-    return base + ".rows", base + ".progress"
-
-
-def run_job(spec):
-    """One (seed, method) job, wherever it runs: run_method, with its rows appended to
-    its own file in the run folder as each evaluation finishes and its progress rewritten
-    beside them, for the main process to read."""
-    rows_path, progress_path = _job_files(spec["out"], spec["seed"], spec["method"])
-    stop_path = os.path.join(spec["out"], JOBS, "stop")
-
-    def report(kind, message):
-        if os.path.exists(stop_path):
-            raise _Stopped
-        if kind == "rows":
-            with open(rows_path, "a") as f:
-                f.write(json.dumps(message["rows"]) + "\n")
-        else:
-            _write_atomic(progress_path, json.dumps(message))
-
-    _job.report = report
-    set_blas_threads(spec.get("blas_threads", 1))
-    try:
-        run_method(spec)
-    except _Stopped:
-        pass
-    finally:
-        _job.report = None
-
-
-def _new_lines(path, offset):
-    """The complete lines written to path after byte `offset`, and the offset after them."""
-    try:
-        with open(path, "rb") as f:
-            f.seek(offset)
-            data = f.read()
-    except FileNotFoundError:
-        return [], offset
-    end = data.rfind(b"\n") + 1
-    return data[:end].decode().splitlines(), offset + end
-
-
-# ---- the experiment ----------------------------------------------------------------------
-
-def run_experiment(s, out, scheduler=None):
-    """Run every (seed, method) job on an executor (make_executor: at most s.jobs local
-    processes, or the Dask cluster at `scheduler`; the goal-conditioned agents, which take
-    longest, first), writing metrics.csv as evaluations finish. Figures and summary.md are
-    drawn from whatever was measured, also after an interruption or failed jobs. Returns
-    the exit code: 128 + the signal if interrupted, 1 if a job failed, else 0."""
-    methods = methods_of(s)
-    order = [(seed, m) for m in sorted(methods, key=lambda m: m == "dqn") for seed in s.seeds]
-    jobs = min(s.jobs or os.cpu_count() or 1, len(order))
-    # BLAS threads per job: the cores shared among the local jobs; 1 on a cluster, whose
-    # worker runs several jobs at once. The job sets them itself (`run_job`).
-    threads = 1 if scheduler else max(1, (os.cpu_count() or 1) // jobs)
-    tasks = [{"settings": asdict(s), "seed": seed, "method": m, "out": out, "blas_threads": threads}
-             for seed, m in order]
-    stopped = []  # the signals received: the run ends as an interruption, keeping its rows
-    signals = [signal.SIGINT, signal.SIGTERM] + (  # SIGINT also where a shell had it ignored
-        [signal.SIGHUP] if signal.getsignal(signal.SIGHUP) != signal.SIG_IGN else [])  # nohup
-    handlers = {sig: signal.signal(sig, lambda signum, frame: stopped.append(signum))
-                for sig in signals}
-    try:
-        with make_executor(jobs, scheduler, threads) as pool:
-            config = {"settings": asdict(s), "seeds": list(s.seeds), "scheduler": scheduler,
-                      "jobs": None if scheduler else jobs,
-                      "blas_threads": threads,
-                      "gcplan.AgentConfig": {m: asdict(make_config(s, m)) for m in methods},
-                      "planner.PlanConfig": {m: asdict(plan_config(s, m)) for m in methods
-                                             if m != "dqn"},
-                      "versions": _versions(), "command": sys.argv, "started": time.strftime("%c")}
-            _write_atomic(os.path.join(out, "config.json"), json.dumps(config, indent=2))
-            t0 = time.time()
-            failed = _run_jobs(tasks, out, pool, stopped)
-        config.update(wall_seconds=round(time.time() - t0, 1), interrupted=bool(stopped))
-        return _write_results(s, out, config, failed, stopped)
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
-
-
-def _run_jobs(tasks, out, pool, stopped):
-    """Submit every task to the executor `pool` and copy the rows the jobs write to metrics.csv,
-    showing their progress, until all have ended or a signal came (`stopped`); then the
-    jobs not started are cancelled and the running ones ended. Returns the failed jobs as
-    (seed, method, traceback)."""
-    keys = [(spec["seed"], spec["method"]) for spec in tasks]
-    offsets, shown, progress, failed = dict.fromkeys(keys, 0), {}, Progress(), []
-    local = isinstance(pool, ProcessPoolExecutor)
-    os.makedirs(os.path.join(out, JOBS))
-    with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, ["seed", "method", "step", "metric", "value"])
-        writer.writeheader()
-        f.flush()  # the header marks the jobs as submitted
-
-        def collect(show=True):  # what the jobs have written since the last call
-            for key in keys:
-                rows_path, progress_path = _job_files(out, *key)
-                lines, offsets[key] = _new_lines(rows_path, offsets[key])
-                for rows in map(json.loads, lines):
-                    writer.writerows(rows)
-                    f.flush()
-                    if show:
-                        progress.evaluated(key, rows)
-                try:
-                    with open(progress_path) as p:
-                        text = p.read()
-                except FileNotFoundError:
-                    continue
-                if show and text != shown.get(key):
-                    shown[key] = text
-                    progress.update(key, json.loads(text))
-
-        futures = {pool.submit(run_job, spec): key for spec, key in zip(tasks, keys)}
-        pending = set(futures)
-        try:
-            while pending and not stopped:
-                done, pending = wait(pending, timeout=0.2)
-                collect()
-                for future in done:
-                    error = None if stopped else _error(future)  # a worker ended by the signal
-                    if error:
-                        failed.append((*futures[future], error))
-        finally:
-            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a second Ctrl-C
-                signal.signal(sig, signal.SIG_IGN)  # must not cut writing what was measured
-            if pending:
-                open(os.path.join(out, JOBS, "stop"), "w").close()  # seen at a job's next report
-                if local:  # local jobs end at once; the pool then fails their futures itself
-                    for p in multiprocessing.active_children():  # (a cancelled one would race it)
-                        p.terminate()
-                else:
-                    for future in pending:
-                        future.cancel()
-        collect(show=False)
-    if local or not pending:  # jobs still running on a cluster must see the stop file
-        shutil.rmtree(os.path.join(out, JOBS))
-    return failed
-
-
-def _error(future):
-    """None for a job that ended well, else the traceback of what ended it: an exception
-    in the job (with the worker's traceback), the worker's death, or the cluster's."""
-    e = future.exception()
-    return None if e is None else "".join(traceback.format_exception(e))
-
-
-def _write_results(s, out, config, failed, stopped):
-    """config.json, errors.log, the figures and summary.md from metrics.csv; the exit code."""
-    failures = [f"seed {seed} {method}: {error.strip().splitlines()[-1]}"
-                for seed, method, error in failed]
-    if failed:
-        with open(os.path.join(out, "errors.log"), "w") as log:
-            log.writelines(f"seed {seed} {method} failed:\n{error}\n" for seed, method, error in failed)
-    config["failed"] = failures
-    _write_atomic(os.path.join(out, "config.json"), json.dumps(config, indent=2))
-    code = 128 + stopped[0] if stopped else 1 if failed else 0
-    table = read_metrics(os.path.join(out, "metrics.csv"))
-    if table:
-        figures = draw_figures(table, out, s.env)
-        status = ("interrupted, " if stopped else "") + (f"{len(failed)} failed, " if failed else "")
-        text = (f"# {ENVS[s.env]}: {len(s.seeds)} seeds x {s.steps} steps "
-                f"({status}{config['wall_seconds'] / 60:.1f} min)\n\n" + summarize(table))
-        if failures:
-            text += "\nFailed jobs (tracebacks in errors.log):\n\n" + "".join(f"- {x}\n" for x in failures)
-        _write_atomic(os.path.join(out, "summary.md"), text)
-        print("\n" + text)
-        print(f"results in {out}: metrics.csv, config.json, summary.md, {', '.join(figures)}")
-    else:
-        print(f"\nnothing was measured; see {out}")
-    for line in failures:
-        print(f"run.py: error: {line} (traceback in {os.path.join(out, 'errors.log')})",
-              file=sys.stderr)
-    return code
-
-
-# ---- python run.py replan RUN: the planner variants on the saved agents ------------------
+# ---- python run.py replan RUN: the planner variants on the saved agents --------------
 
 REPLAN_FIELDS = ("path", "variant", "return", "worst", "true", "estimate", "converged", "preplan_s",
                  "cleanups")
@@ -1072,7 +822,7 @@ def replan_one(task):
     return {"path": path, "variant": variant, "return": runs[:, 0].mean(),
             "worst": runs[:, 0].min(), "true": runs[:, 1].mean(), "estimate": runs[:, 2].mean(),
             "converged": bool(planner.info["converged"]), "preplan_s": preplan,
-            "cleanups": planner.cleanups}
+            "cleanups": getattr(planner, "cleanups", 0)}
 
 
 def _check_agent(path, env):
@@ -1110,7 +860,7 @@ def replan(run_dir, episodes=20, jobs=0):
         raise SystemExit(_fail(f"no seed*_planner.npz in {run_dir!r}: give a run's folder"))
     try:
         env_name = _run_config(run_dir)["settings"]["env"]
-        env = gym.make(ENVS.get(env_name, env_name))
+        env = gym.make(ENVS[env_name])
     except (OSError, ValueError, gym.error.Error) as e:
         raise SystemExit(_fail(f"cannot read the run's config.json in {run_dir!r}: {e}"))
     bad = {}
@@ -1163,7 +913,7 @@ def replan(run_dir, episodes=20, jobs=0):
     return 2 if bad else 0
 
 
-# ---- python run.py bench: the two hot paths and the training loop -----------------------
+# ---- python run.py bench: the two hot paths and the training loop --------------------
 
 def _timed(fn, repeats):
     """(median, min, max) seconds of `repeats` calls after one warm-up call."""
@@ -1273,15 +1023,15 @@ def bench_planning(quick, agent_path):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # reported as dp_converged
             t = time.perf_counter()  # the DP, and R's projection onto its bounds if any
-            planner = planners[dp_key] = Planner(agent, W, (1.0, 1.0), plan, preplanned=pv)
+            planner = planners[dp_key] = make_planner(agent, W, (1.0, 1.0), plan, preplanned=pv)
             dp = time.perf_counter() - t
         info = planner.info
         act = _timed(lambda: planner.act(states[-1]), 5 if quick else 50)
         out.update({f"{dp_key}_ms_per_iter_N{n}": 1e3 * dp / info["iterations"], f"{dp_key}_s_N{n}": dp,
                     f"{dp_key}_iters_N{n}": info["iterations"],
                     f"{dp_key}_converged_N{n}": info["converged"], f"{act_key}_N{n}": 1e3 * act[0]})
-    reference = Planner(agent, W, (1.0, 1.0), replace(default, solver="policy"),
-                        preplanned=pv, all_pairs=True)
+    reference = make_planner(agent, W, (1.0, 1.0), replace(default, solver="policy"),
+                             preplanned=pv, all_pairs=True)
     out[f"act_ms_default_all_pairs_N{n}"] = 1e3 * _timed(lambda: reference.act(states[-1]),
                                                          5 if quick else 50)[0]
     probe = states[-200:]
@@ -1388,38 +1138,268 @@ def _blas_name():
         return "unknown"
 
 
-def run_command(argv):
-    """The subcommands replan, bench and report, with their own --help."""
-    p = _Parser(prog="run.py", description="The subcommands besides running an experiment.")
-    sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("replan", help="every planner variant on a run's saved agents",
-                       description=replan.__doc__.split("\n\n")[0])
-    r.add_argument("run_dir", metavar="RUN_FOLDER")
-    r.add_argument("--episodes", type=int, default=20, help="episodes per agent and variant")
-    r.add_argument("--jobs", type=int, default=0, help="parallel processes (default: cores)")
-    b = sub.add_parser("bench", help="the hot paths and the training loop",
-                       description=bench.__doc__)
-    b.add_argument("--quick", action="store_true", help="a few seconds, with a tiny network")
-    b.add_argument("--out", default="bench.json", help="the JSON file (default: bench.json)")
-    rep = sub.add_parser("report", help="redraw a run's figures and summary.md",
-                         description=report.__doc__.split("\n\n")[0])
-    rep.add_argument("run_dir", metavar="RUN_FOLDER")
-    a = p.parse_args(argv)
-    if a.command == "replan":
-        if a.episodes < 1 or a.jobs < 0:
-            raise SystemExit(_fail("replan needs --episodes >= 1 and --jobs >= 0"))
-        return replan(a.run_dir, a.episodes, a.jobs)
-    if a.command == "bench":
-        return bench(a.quick, a.out)
-    return report(a.run_dir)
+# ---- where the jobs run: local processes or a Dask cluster, reporting through files ----
+
+def _run_jobs(tasks, out, pool, stopped):
+    """Submit every task to the executor `pool` and copy the rows the jobs write to metrics.csv,
+    showing their progress, until all have ended or a signal came (`stopped`); then the
+    jobs not started are cancelled and the running ones ended. Returns the failed jobs as
+    (seed, method, traceback)."""
+    keys = [(spec["seed"], spec["method"]) for spec in tasks]
+    offsets, shown, progress, failed = dict.fromkeys(keys, 0), {}, Progress(), []
+    local = isinstance(pool, ProcessPoolExecutor)
+    os.makedirs(os.path.join(out, JOBS))
+    with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, ["seed", "method", "step", "metric", "value"])
+        writer.writeheader()
+        f.flush()  # the header marks the jobs as submitted
+
+        def collect(show=True):  # what the jobs have written since the last call
+            for key in keys:
+                rows_path, progress_path = _job_files(out, *key)
+                lines, offsets[key] = _new_lines(rows_path, offsets[key])
+                for rows in map(json.loads, lines):
+                    writer.writerows(rows)
+                    f.flush()
+                    if show:
+                        progress.evaluated(key, rows)
+                try:
+                    with open(progress_path) as p:
+                        text = p.read()
+                except FileNotFoundError:
+                    continue
+                if show and text != shown.get(key):
+                    shown[key] = text
+                    progress.update(key, json.loads(text))
+
+        futures = {pool.submit(run_job, spec): key for spec, key in zip(tasks, keys)}
+        pending = set(futures)
+        try:
+            while pending and not stopped:
+                done, pending = wait(pending, timeout=0.2)
+                collect()
+                for future in done:
+                    error = None if stopped else _error(future)  # a worker ended by the signal
+                    if error:
+                        failed.append((*futures[future], error))
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a second Ctrl-C
+                signal.signal(sig, signal.SIG_IGN)  # must not cut writing what was measured
+            if pending:
+                open(os.path.join(out, JOBS, "stop"), "w").close()  # seen at a job's next report
+                if local:  # local jobs end at once; the pool then fails their futures itself
+                    for p in multiprocessing.active_children():  # (a cancelled one would race it)
+                        p.terminate()
+                else:
+                    for future in pending:
+                        future.cancel()
+        collect(show=False)
+    if local or not pending:  # jobs still running on a cluster must see the stop file
+        shutil.rmtree(os.path.join(out, JOBS))
+    return failed
 
 
-def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] in (["replan"], ["bench"], ["report"]):
-        return run_command(argv)
-    s, out, scheduler = parse_settings(argv)
-    return run_experiment(s, out, scheduler)
+def _error(future):
+    """None for a job that ended well, else the traceback of what ended it: an exception
+    in the job (with the worker's traceback), the worker's death, or the cluster's."""
+    e = future.exception()
+    return None if e is None else "".join(traceback.format_exception(e))
+
+
+@contextmanager
+def make_executor(jobs, scheduler=None, threads=1):
+    """A concurrent.futures.Executor for independent jobs: `jobs` fresh local processes
+    with `threads` BLAS threads each, or the Dask cluster at the address `scheduler`
+    (whose workers need this folder on their path and the run folder on a shared disk)."""
+    if scheduler:
+        import distributed  # optional (not in requirements.txt): only a cluster run needs it
+        try:
+            client = distributed.Client(scheduler, timeout=10)
+        except (OSError, ValueError) as e:
+            raise SystemExit(_fail(f"cannot reach the Dask scheduler {scheduler!r}: {e}"))
+        with client:
+            yield client.get_executor()
+        return
+    _set_blas_threads(threads)
+    with ProcessPoolExecutor(jobs, mp_context=get_context("spawn"), initializer=_worker_init,
+                             initargs=(os.getpid(),)) as pool:
+        yield pool
+
+
+def _worker_init(parent):
+    """A local worker process: Ctrl-C and a closed terminal are the main process's to
+    handle, and the worker ends when the main process is gone (SIGKILL, a crash), for it
+    would go on training and rewriting the run's agents after metrics.csv has stopped."""
+    for sig in (signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+    threading.Thread(target=watch, daemon=True).start()
+
+
+JOBS = ".jobs"  # the run folder's subfolder where running jobs leave rows and progress
+
+
+_job = threading.local()  # the job this thread runs (a Dask worker runs several at once)
+
+
+def _send(kind, **message):
+    """A job's new metric rows ("rows") or its progress ("progress"), from train_method."""
+    report = getattr(_job, "report", None)
+    if report is not None:
+        report(kind, message)
+
+
+class _Stopped(Exception):
+    """The run was interrupted: a job that runs on a cluster ends at its next report."""
+
+
+def _job_files(out, seed, method):
+    base = os.path.join(out, JOBS, f"seed{seed}_{method}")
+    return base + ".rows", base + ".progress"
+
+
+def run_job(spec):
+    """One (seed, method) job, wherever it runs: run_method, with its rows appended to
+    its own file in the run folder as each evaluation finishes and its progress rewritten
+    beside them, for the main process to read."""
+    rows_path, progress_path = _job_files(spec["out"], spec["seed"], spec["method"])
+    stop_path = os.path.join(spec["out"], JOBS, "stop")
+
+    def report(kind, message):
+        if os.path.exists(stop_path):
+            raise _Stopped
+        if kind == "rows":
+            with open(rows_path, "a") as f:
+                f.write(json.dumps(message["rows"]) + "\n")
+        else:
+            atomic_write(progress_path, json.dumps(message))
+
+    _job.report = report
+    set_blas_threads(spec.get("blas_threads", 1))
+    try:
+        run_method(spec)
+    except _Stopped:
+        pass
+    finally:
+        _job.report = None
+
+
+def _new_lines(path, offset):
+    """The complete lines written to path after byte `offset`, and the offset after them."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(offset)
+            data = f.read()
+    except FileNotFoundError:
+        return [], offset
+    end = data.rfind(b"\n") + 1
+    return data[:end].decode().splitlines(), offset + end
+
+
+class Progress:
+    """One line per (seed, method) started, rewritten in place on a terminal; elsewhere a
+    line per finished evaluation."""
+
+    def __init__(self, stream=sys.stdout):
+        self.stream, self.lines, self.latest, self.drawn = stream, {}, {}, 0
+        self.tty = stream.isatty()
+
+    def update(self, key, m):
+        eta = (m["total"] - m["step"]) / max(m["sps"], 1e-9)
+        self.lines[key] = (f"seed {m['seed']}  {m['method']:<14} {m['step']:>7}/{m['total']}"
+                           f"  {m['sps']:6.0f} steps/s  ETA {eta / 60:5.1f} min  "
+                           f"{self.latest.get(key, '')}")
+        if self.tty:
+            self.stream.write("\x1b[F" * self.drawn)
+            for k in sorted(self.lines):
+                self.stream.write("\x1b[2K" + self.lines[k] + "\n")
+            self.drawn = len(self.lines)
+            self.stream.flush()
+
+    def evaluated(self, key, rows):
+        self.latest[key] = _labelled(rows)
+        if not self.tty and rows:
+            print(f"seed {key[0]}  {key[1]:<14} step {rows[0]['step']:>7}  {self.latest[key]}",
+                  file=self.stream, flush=True)
+
+
+def _labelled(rows):
+    """The returns of one evaluation, each after the method or planner it belongs to."""
+    by_method = {}
+    for r in rows:
+        if r["metric"] in ("external_return", "gc_return"):
+            by_method.setdefault(r["method"], []).append(f"{r['metric']} {r['value']:.4g}")
+    return "; ".join(f"{method} {' '.join(values)}" for method, values in by_method.items())
+
+
+# ---- the machine a result comes from -------------------------------------------------
+
+def _versions():
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "gymnasium": gym.__version__, "matplotlib": version("matplotlib"),
+            "platform": platform.platform(), **machine()}
+
+
+def machine():
+    """The CPU and the BLAS kernel that made a result: the same seed gives the same numbers
+    only on the same kernel (an FMA kernel rounds a product differently from another)."""
+    cpu, flags = platform.processor() or "unknown", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = dict((k.strip(), v.strip()) for k, v in
+                        (line.split(":", 1) for line in f.read().split("\n\n")[0].splitlines()
+                         if ":" in line))
+        cpu, flags = info.get("model name", cpu), set(info.get("flags", "").split())
+    except (OSError, ValueError):
+        pass
+    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2" if flags else "unknown"
+    return {"cpu": f"{cpu} ({isa})", "blas_kernel": blas_kernel()}
+
+
+def blas_kernel():
+    """OpenBLAS's kernel for this CPU (OPENBLAS_CORETYPE picks another), read from the
+    library NumPy loaded; "unknown" for another BLAS."""
+    corename = _openblas("get_corename")
+    if corename is None:
+        return "unknown"
+    corename.restype = ctypes.c_char_p
+    return f"OpenBLAS {corename().decode()}"
+
+
+def set_blas_threads(n):
+    """The BLAS threads of this process from now on (OpenBLAS; others keep theirs). A job
+    sets its own: a product is summed differently with another number of threads."""
+    set_threads = _openblas("set_num_threads")
+    if set_threads is not None:
+        set_threads(int(n))
+
+
+def _openblas(function):
+    """The OpenBLAS function of that name in the library NumPy loaded (its builds prefix
+    and suffix the names), or None."""
+    try:
+        with open("/proc/self/maps") as f:
+            libs = sorted({line.split()[-1] for line in f if "openblas" in line.lower()})
+    except OSError:
+        libs = []
+    for path in libs:
+        for name in (f"scipy_openblas_{function}64_", f"scipy_openblas_{function}",
+                     f"openblas_{function}64_", f"openblas_{function}"):
+            try:
+                return getattr(ctypes.CDLL(path), name)
+            except (OSError, AttributeError):
+                continue
+    return None
+
+
+def _set_blas_threads(n):
+    """BLAS threads of the processes spawned from now on (read when they import NumPy)."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(n)
 
 
 if __name__ == "__main__":

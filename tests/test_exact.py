@@ -422,3 +422,48 @@ def test_plan_value_follows_the_selection(grid, delta, waypoints):
     at_s = {"R": np.array([[-2, 0, 0]], np.float32), "V": np.array([[0.5, 0, 0]], np.float32)}
     want = -2 + 0.5 * (-3 + 0.9 * (-5 + 0.8 * 0))
     assert exact.plan_value(Chosen(), None, {"R": R, "V": V}, at_s) == pytest.approx(want, rel=1e-6)
+
+
+# ---- CartPole's oracle beside Fig. 1a ---------------------------------------------------
+
+def test_cartpole_step_is_gymnasiums_and_the_search_finds_the_best_open_loop_return():
+    """The vectorized dynamics equal gymnasium's CartPole-v1 step; and on short horizons
+    best_gc_return equals the best gamma^T over every action sequence played in the real
+    environment (a brute force through env.step)."""
+    import itertools
+    from gcplan import reached, sample_goal
+    env = gym.make("CartPole-v1")
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    for _ in range(20):
+        state = rng.uniform(-0.2, 0.2, 4)
+        for a in (0, 1):
+            env.unwrapped.state = state.copy()
+            obs, _, terminated, _, _ = env.step(a)
+            mine, ended = exact.cartpole_step(env, state[None], a)
+            np.testing.assert_allclose(mine[0], env.unwrapped.state, rtol=1e-12, atol=1e-15)
+            assert bool(ended[0]) == terminated
+    delta = np.array([0.01, 0.1, 0.01, 0.15], np.float32)
+    horizon, gamma = 6, 0.99
+    found = 0
+    for goal_seed in range(8):
+        best = exact.best_gc_return(env, delta, np.random.default_rng(goal_seed), goals=1,
+                                  horizon=horizon, gamma=gamma, d_range=(0.5, 3.0))
+        g_rng = np.random.default_rng(goal_seed)
+        s0, _ = env.reset(seed=int(g_rng.integers(2**31)))
+        g = sample_goal(np.asarray(s0, np.float32), delta, g_rng, (0.5, 3.0))
+        start = env.unwrapped.state.copy()
+        brute = 0.0
+        for actions in itertools.product((0, 1), repeat=horizon):
+            env.reset(seed=0)
+            env.unwrapped.state = start.copy()
+            for t, a in enumerate(actions, 1):
+                obs, _, terminated, _, _ = env.step(a)
+                if reached(obs, g, delta):
+                    brute = max(brute, gamma**t)
+                    break
+                if terminated:
+                    break
+        assert best == pytest.approx(brute, rel=1e-12)
+        found += brute > 0
+    assert 0 < found < 8  # some goals reachable within the horizon, some not

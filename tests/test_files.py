@@ -21,7 +21,7 @@ import mlp
 import run
 from gcplan import Agent, AgentConfig
 from mlp import MLP
-from planner import Planner, plan_episode
+from planner import Planner, make_planner, plan_episode
 from replay import ReplayBuffer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -301,14 +301,14 @@ def test_replan_replans_the_saved_agents_with_the_numbers_of_a_direct_planner(ru
     for path in paths:
         for variant in ("paper", run.Experiment.planner, "bounds+cutoff+pessimistic+cleanup"):
             agent, arrays = Agent.load(path)
-            planner = Planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]),
-                              run.PLANNERS[variant], delta=arrays["delta"])
+            planner = make_planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]),
+                                   run.PLANNERS[variant], delta=arrays["delta"])
             runs = np.array([plan_episode(env, planner, 10_000 + i) for i in range(2)])
             row = next(r for r in rows if r["path"] == path and r["variant"] == variant)
             assert float(row["return"]) == runs[:, 0].mean()
             assert float(row["true"]) == runs[:, 1].mean()
             assert float(row["estimate"]) == runs[:, 2].mean()
-            assert int(row["cleanups"]) == planner.cleanups
+            assert int(row["cleanups"]) == getattr(planner, "cleanups", 0)
     text = (run_copy / "replan.md").read_text()
     assert "(2 seeds, 2 episodes each" in text and "Not replanned" not in text
     for variant in run.PLANNERS:

@@ -555,7 +555,7 @@ def test_policy_solver_targets_evaluate_the_eq3_selection(seed, n):
                                rtol=1e-9, atol=1e-12)
 
 
-# ---- beyond the paper: R_g bounds from the reward range, trusted edges -----------------
+# ---- beyond the paper: R_g bounds from the reward range, usable pairs ------------------
 
 @settings(max_examples=40, **SETTINGS)
 @given(seed=seeds, S=n_states, A=n_actions, gamma=gammas, n_terminal=n_terminals,
@@ -579,19 +579,19 @@ def test_reward_bounds_hold_for_tabular_goal_values(seed, S, A, gamma, n_termina
 
 @settings(max_examples=40, **SETTINGS)
 @given(RV=square_matrices(), data=st.data())
-def test_trusted_edges(RV, data):
-    """edges restricts the max: all-True edges change nothing; the value equals Eq. 3 on
-    the trusted pairs alone (untrusted pairs given R = -big, V = 0, which never win
-    while a row has a trusted pair); a row with no trusted pair keeps all of its pairs."""
+def test_usable_pairs_restrict_the_max(RV, data):
+    """usable restricts the max: all pairs usable changes nothing; the value equals Eq. 3
+    on the usable pairs alone (the others given R = -big, V = 0, which never win while a
+    row has a usable pair); a row with no usable pair keeps all of its pairs."""
     R, V = RV
     n = len(R)
-    edges = np.array(data.draw(hnp.arrays(bool, (n, n))))
-    edges[0] = False  # row 0 has no trusted pair: it keeps all of them
+    usable = np.array(data.draw(hnp.arrays(bool, (n, n))))
+    usable[0] = False  # row 0 has no usable pair: it keeps all of them
     base = solve(R, V, tol=1e-12, max_iters=100_000)
-    np.testing.assert_allclose(solve(R, V, edges=np.ones((n, n), bool), tol=1e-12,
+    np.testing.assert_allclose(solve(R, V, usable=np.ones((n, n), bool), tol=1e-12,
                                      max_iters=100_000), base, rtol=0, atol=1e-12)
-    kept = edges | ~edges.any(axis=1, keepdims=True)
-    v = solve(R, V, edges=edges, tol=1e-12, max_iters=100_000)
+    kept = usable | ~usable.any(axis=1, keepdims=True)
+    v = solve(R, V, usable=usable, tol=1e-12, max_iters=100_000)
     big = 1e6 * (1 + np.abs(R).max())
     expected = solve(np.where(kept, R, -big), np.where(kept, V, 0.0), tol=1e-12,
                      max_iters=100_000)
@@ -629,11 +629,11 @@ def test_planner_shares_one_preplan_between_variants(clipped, plan):
 
 
 @settings(max_examples=100, **SETTINGS)
-@given(RV=square_matrices(), data=st.data(), edges=st.booleans())
-def test_pessimistic_ensemble_of_two(RV, data, edges):
+@given(RV=square_matrices(), data=st.data(), restrict=st.booleans())
+def test_pessimistic_ensemble_of_two(RV, data, restrict):
     """pessimistic: the fixed point of v[i] = max_j min(R, R') + min(V v, V' v)[i, j]
     (checked by its residual); it converges, it is at most Eq. 3 on the online values
-    alone (each backup is at most the online one), with trusted edges too, and for
+    alone (each backup is at most the online one), with usable pairs too, and for
     rewards >= 0 at least the Eq. 7 value of the plan the online values select
     (solver="policy": that plan evaluated with min(R, R') + min(V, V') v, which is the
     pessimistic backup when v >= 0, so the max over all plans is at least as high)."""
@@ -641,8 +641,8 @@ def test_pessimistic_ensemble_of_two(RV, data, edges):
     Rt = R - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-1.0, 3.0)))
     Vt = np.clip(V - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-0.2, 0.5))),
                  0.0, 0.95)
-    E = np.array(data.draw(hnp.arrays(bool, R.shape))) if edges else None
-    kw = dict(edges=E, tol=1e-12, max_iters=100_000)
+    E = np.array(data.draw(hnp.arrays(bool, R.shape))) if restrict else None
+    kw = dict(usable=E, tol=1e-12, max_iters=100_000)
     with strict():
         v = solve(R, V, Rt, Vt, pessimistic=True, **kw)
         online = solve(R, V, **kw)
@@ -657,8 +657,8 @@ def test_pessimistic_ensemble_of_two(RV, data, edges):
 
 
 @settings(max_examples=100, **SETTINGS)
-@given(data=st.data(), n=st.integers(1, 70), m=st.integers(1, 6), edges=st.booleans())
-def test_pessimistic_backup_is_the_lowest_member_bit_for_bit(data, n, m, edges):
+@given(data=st.data(), n=st.integers(1, 70), m=st.integers(1, 6), restrict=st.booleans())
+def test_pessimistic_backup_is_the_lowest_member_bit_for_bit(data, n, m, restrict):
     """The pessimistic backup as one backup, R_low + V_b v with V_b = min(V, V') where
     v[j] >= 0 and max(V, V') where v[j] < 0, selects and evaluates exactly (bit for bit)
     as the ensemble min(R_low + V v, R_low + V' v) written out, for float32 pair values
@@ -668,8 +668,8 @@ def test_pessimistic_backup_is_the_lowest_member_bit_for_bit(data, n, m, edges):
     R, Rt = (data.draw(hnp.arrays(np.float32, (n, m), elements=rewards)) for _ in range(2))
     V, Vt = (data.draw(hnp.arrays(np.float32, (n, m), elements=discounts)) for _ in range(2))
     v = data.draw(hnp.arrays(np.float64, m, elements=st.floats(-100.0, 100.0)))
-    E = np.array(data.draw(hnp.arrays(bool, (n, m)))) if edges else None
-    select, evaluate = planner.backups(R, V, Rt, Vt, pessimistic=True, edges=E)
+    E = np.array(data.draw(hnp.arrays(bool, (n, m)))) if restrict else None
+    select, evaluate = planner.backups(R, V, Rt, Vt, pessimistic=True, usable=E)
     best, value = planner.plan_step(select, evaluate, v)
     R_low = np.minimum(R, Rt)
     ensemble = np.minimum(V * v + R_low, Vt * v + R_low)
@@ -689,7 +689,7 @@ def test_pessimistic_needs_targets():
 
 def spread_agent(seed=0, critics=1):
     """A small agent, built deterministically, whose V = max_a Q spreads across the cut-off
-    gamma^20 (rows with no trusted pair, rows with exactly one) and whose target networks
+    gamma^20 (rows with no usable pair, rows with exactly one) and whose target networks
     differ from the online ones (an ensemble's members differ by their initialisation).
     Layers 64 wide: BLAS rounds one row (gemv) otherwise."""
     from gcplan import Agent, AgentConfig
@@ -762,8 +762,8 @@ def test_pair_values_with_trust_are_the_all_pairs_values_where_usable(chunk_pair
     part = planner.pair_values(agent, W, W, chunk_pairs=chunk_pairs, trust=t)
     usable = planner.usable_pairs(full["V"] >= t)
     np.testing.assert_array_equal(part["usable"], usable)
-    trusted = (full["V"] >= t).sum(axis=1)
-    assert usable.mean() < 0.7 and np.any(trusted == 0) and np.any(trusted == 1)
+    above = (full["V"] >= t).sum(axis=1)
+    assert usable.mean() < 0.7 and np.any(above == 0) and np.any(above == 1)
     for k in ("a", "V"):
         np.testing.assert_array_equal(part[k], full[k])
     x, a = pair_inputs(W, W), full["a"].ravel()
@@ -782,7 +782,7 @@ def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs(critics, monke
     estimates the same value, bit for bit, as with every network on every pair (one
     agent, and an ensemble of three). The arithmetic is the all-pairs one in both
     (`same_shape_forward_rows`), so this checks the logic: which pairs are computed,
-    trusted and read; the rounding of the gathered rows is the test above's."""
+    usable and read; the rounding of the gathered rows is the test above's."""
     import gymnasium as gym
     from run import PLANNERS
 
@@ -793,9 +793,9 @@ def test_planner_on_usable_pairs_acts_bit_for_bit_as_on_all_pairs(critics, monke
     for name in PLANNERS:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            fast = planner.Planner(agent, W, (1.0, 1.0), PLANNERS[name], delta=delta)
-            ref = planner.Planner(agent, W, (1.0, 1.0), PLANNERS[name], all_pairs=True,
-                                  delta=delta)
+            fast = planner.make_planner(agent, W, (1.0, 1.0), PLANNERS[name], delta=delta)
+            ref = planner.make_planner(agent, W, (1.0, 1.0), PLANNERS[name], all_pairs=True,
+                                       delta=delta)
         np.testing.assert_array_equal(fast.v, ref.v)
         assert fast.info == ref.info
         s, done, steps = env.reset(seed=3)[0], False, 0
@@ -820,23 +820,23 @@ def plain_value_iteration(select, evaluate, tol, max_iters):
 
 
 @settings(max_examples=150, **SETTINGS)
-@given(data=st.data(), n=st.integers(1, 80), targets=st.booleans(), edges=st.booleans(),
+@given(data=st.data(), n=st.integers(1, 80), targets=st.booleans(), restrict=st.booleans(),
        r_lo=st.sampled_from([-50.0, 0.0]), v_hi=st.sampled_from([0.5, 0.9, 0.99]),
        dtype=st.sampled_from([np.float32, np.float64]))
-def test_value_iteration_on_selectable_pairs_is_the_plain_iteration(
-        data, n, targets, edges, r_lo, v_hi, dtype):
+def test_value_iteration_on_candidate_pairs_is_the_plain_iteration(
+        data, n, targets, restrict, r_lo, v_hi, dtype):
     """The iteration of Eq. 3 and of the pessimistic backup sweeps only the pairs that can
     still be selected (action elimination); its iterates, iteration count and last
     change are exactly (==) those of the iteration over every pair, with rewards of
-    either sign (iterates that rise, fall, or both), trusted edges, discounts up to 0.99
+    either sign (iterates that rise, fall, or both), usable pairs, discounts up to 0.99
     and float32 or float64 pair values (n > 64 crosses a row block)."""
     rewards = st.floats(r_lo, 50.0, width=32)
     discounts = st.floats(0.0, float(np.float32(v_hi)), width=32)
     R, Rt = (data.draw(hnp.arrays(dtype, (n, n), elements=rewards)) for _ in range(2))
     V, Vt = (data.draw(hnp.arrays(dtype, (n, n), elements=discounts)) for _ in range(2))
-    E = np.array(data.draw(hnp.arrays(bool, (n, n)))) if edges else None
+    E = np.array(data.draw(hnp.arrays(bool, (n, n)))) if restrict else None
     select, evaluate = planner.backups(R, V, *((Rt, Vt) if targets else (None, None)),
-                                       pessimistic=targets, edges=E)
+                                       pessimistic=targets, usable=E)
     assert evaluate is select  # the contractions, which the elimination needs
     v, info = planner._value_iteration(select, evaluate, 1e-6, 5000)
     v_ref, info_ref = plain_value_iteration(select, evaluate, 1e-6, 5000)
@@ -845,7 +845,7 @@ def test_value_iteration_on_selectable_pairs_is_the_plain_iteration(
 
 
 def test_action_elimination_keeps_few_pairs_near_the_fixed_point():
-    """Near the fixed point the selectable pairs are few (here below 2% of 300^2), and
+    """Near the fixed point the candidate pairs are few (here below 2% of 300^2), and
     they hold every row's best pair there."""
     rng = np.random.default_rng(3)
     n = 300
@@ -853,7 +853,7 @@ def test_action_elimination_keeps_few_pairs_near_the_fixed_point():
     select, evaluate = planner.backups(R, V)
     v, _ = planner._value_iteration(select, evaluate, 1e-9, 10_000)
     change = float(np.max(np.abs(planner.plan_step(select, evaluate, v)[1] - v)))
-    rows, cols, starts, _ = planner._selectable(select, None, v, 0.99 / 0.01 * change, 1)
+    rows, cols, starts, _ = planner._candidates(select, None, v, 0.99 / 0.01 * change, 1)
     assert len(cols) < 0.02 * n * n and np.array_equal(starts, np.searchsorted(rows, np.arange(n)))
     best = planner.plan_step(select, evaluate, v)[0]
     assert set(zip(range(n), best)) <= set(zip(rows, cols))
@@ -862,10 +862,10 @@ def test_action_elimination_keeps_few_pairs_near_the_fixed_point():
 # ---- policy iteration of the pessimistic backup ------------------------------------------
 
 @settings(max_examples=100, **SETTINGS)
-@given(RV=square_matrices(), data=st.data(), edges=st.booleans())
-def test_pessimistic_policy_iteration_reaches_the_iterations_fixed_point(RV, data, edges):
+@given(RV=square_matrices(), data=st.data(), restrict=st.booleans())
+def test_pessimistic_policy_iteration_reaches_the_iterations_fixed_point(RV, data, restrict):
     """solver="policy" with `pessimistic` (rewards of both signs, so v of both signs, and
-    trusted edges): the fixed point the iteration converges to, within the tolerance, with
+    usable pairs): the fixed point the iteration converges to, within the tolerance, with
     converged (no warning). How few rounds it needs is
     `test_pessimistic_policy_iteration_needs_few_backups`: where the iteration stops after a
     sweep or two (values below tol), a sign change of v can cost policy iteration a round more."""
@@ -873,8 +873,8 @@ def test_pessimistic_policy_iteration_reaches_the_iterations_fixed_point(RV, dat
     Rt = R - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-1.0, 3.0)))
     Vt = np.clip(V - data.draw(hnp.arrays(np.float64, R.shape, elements=st.floats(-0.2, 0.5))),
                  0.0, 0.95)
-    E = np.array(data.draw(hnp.arrays(bool, R.shape))) if edges else None
-    kw = dict(edges=E, pessimistic=True, tol=1e-12, max_iters=100_000, return_info=True)
+    E = np.array(data.draw(hnp.arrays(bool, R.shape))) if restrict else None
+    kw = dict(usable=E, pessimistic=True, tol=1e-12, max_iters=100_000, return_info=True)
     with strict():
         v_it, it = solve(R, V, Rt, Vt, solver="iterate", **kw)
         v_pi, pi = solve(R, V, Rt, Vt, solver="policy", **kw)
@@ -926,7 +926,7 @@ def test_k_nearest_keeps_the_k_closest_usable_pairs_of_each_row(seed, k):
         full = planner.Planner(agent, W, (1.0, 1.0), replace(base, k_nearest=len(W)))
         plain = planner.Planner(agent, W, (1.0, 1.0), base)
     pv = planner.pair_values(agent, W, W, trust=agent.cfg.gamma ** 20)
-    usable, kept = pv["usable"], p.trusted(pv)
+    usable, kept = pv["usable"], p.usable(pv)
     assert np.all(kept <= usable)
     for row_usable, row_kept, V in zip(usable, kept, pv["V"]):
         n = min(k, row_usable.sum())
@@ -941,7 +941,7 @@ def test_k_nearest_keeps_the_k_closest_usable_pairs_of_each_row(seed, k):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         v = planner.solve(projected["R"], projected["V"], projected["R_target"],
-                          projected["V_target"], edges=kept, pessimistic=True)
+                          projected["V_target"], usable=kept, pessimistic=True)
     np.testing.assert_array_equal(p.v, v)
 
 
@@ -955,7 +955,7 @@ def stuck(p, s, steps):
     out = []
     for _ in range(steps):
         p.act(s)
-        out.append((p._commit[0], p.cleanups))
+        out.append((p.pursuit.waypoint, p.cleanups))
     return out
 
 
@@ -973,11 +973,13 @@ def test_cleanup_removes_a_pursued_edge_at_its_deadline_and_resolves(seed, state
     s = np.random.default_rng(state).standard_normal(4).astype(np.float32) * 3
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        p = planner.Planner(agent, W, (1.0, 1.0), replace(base, cleanup=m), delta=np.full(4, 1e-3))
-        plain = planner.Planner(agent, W, (1.0, 1.0), base)
+        p = planner.make_planner(agent, W, (1.0, 1.0), replace(base, deadline_factor=m),
+                                 delta=np.full(4, 1e-3))
+        plain = planner.make_planner(agent, W, (1.0, 1.0), base)
         pv = planner.pair_values(agent, s[None], W)
         nearest = int(np.argmax(pv["V"][0]))
         log = stuck(p, s, 60)
+    assert type(p) is planner.CleanupPlanner and type(plain) is planner.Planner
     first = log[0][0]
     deadline = int(np.ceil(m * np.log(pv["V"][0, first]) / np.log(agent.cfg.gamma)))
     assert first == plain.next_waypoint(s)[0]
@@ -993,11 +995,11 @@ def test_cleanup_removes_a_pursued_edge_at_its_deadline_and_resolves(seed, state
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         projected = p.pairs(W, True)
-        usable = planner.usable_pairs(p.trusted(projected))
+        usable = planner.usable_pairs(projected["V"] >= agent.cfg.gamma ** 20)
         kept = usable & ~p.removed
-        edges = kept | (usable & ~kept.any(axis=1, keepdims=True))
+        left = kept | (usable & ~kept.any(axis=1, keepdims=True))
         v = planner.solve(projected["R"], projected["V"], projected["R_target"],
-                          projected["V_target"], edges=edges, pessimistic=True)
+                          projected["V_target"], usable=left, pessimistic=True)
     np.testing.assert_array_equal(p.v, v)
 
 
@@ -1011,18 +1013,19 @@ def test_commit_follows_the_chosen_waypoint_until_its_deadline(seed, state):
     agent, W = spread_agent(seed)
     rng = np.random.default_rng(state)
     states = (rng.standard_normal((120, 4)) * 3).astype(np.float32)
-    plan = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True, cleanup=2.0,
-                              commit=True)
+    plan = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True,
+                              deadline_factor=2.0, commit=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        p = planner.Planner(agent, W, (1.0, 1.0), plan, delta=np.full(4, 1e-3))
+        p = planner.make_planner(agent, W, (1.0, 1.0), plan, delta=np.full(4, 1e-3))
         p.act(states[0])
-        j, nearest, deadline = p._commit
-        assert deadline == np.ceil(2.0 * np.log(planner.pair_values(agent, states[:1], W)["V"][0, j])
-                                   / np.log(agent.cfg.gamma))
+        j, nearest, deadline = p.pursuit
+        V = planner.pair_values(agent, states[:1], W)["V"][0]
+        assert nearest == int(np.argmax(V))
+        assert deadline == np.ceil(2.0 * np.log(V[j]) / np.log(agent.cfg.gamma))
         for s in states[1:min(int(deadline), len(states))]:
             assert p.act(s) == int(np.argmax(agent.q_values(s, W[j])[0]))
-            assert p._commit[0] == j and p.cleanups == 0
+            assert p.pursuit.waypoint == j and p.cleanups == 0
         if deadline < len(states):
             p.act(states[int(deadline)])
             assert p.cleanups == 1 and p.removed[nearest, j] and p.removed.sum() == 1
@@ -1030,50 +1033,57 @@ def test_commit_follows_the_chosen_waypoint_until_its_deadline(seed, state):
 
 def test_cleanup_keeps_a_rows_last_edges_whose_values_exist():
     """A waypoint (or a state) whose usable pairs were all removed keeps them: the pairs
-    outside were never evaluated (NaN under the trust cut-off), so the re-solve and the
+    outside were never evaluated (NaN under the cut-off), so the re-solve and the
     acting must not read them. (Regression: such a row once fell back to every pair, and
     the re-solve refused the NaN of R.)"""
     agent, W = spread_agent(2)
-    plan = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True, cleanup=2.0)
+    plan = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True, deadline_factor=2.0)
+    every, cutoff = np.arange(len(W)), agent.cfg.gamma ** 20
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        p = planner.Planner(agent, W, (1.0, 1.0), plan, delta=np.full(4, 1e-3))
-        usable = planner.usable_pairs(p.trusted(p._preplan))
+        p = planner.make_planner(agent, W, (1.0, 1.0), plan, delta=np.full(4, 1e-3))
+        usable = p.usable(p.preplan)
+        np.testing.assert_array_equal(usable, planner.usable_pairs(p.preplan["V"] >= cutoff))
         i = int(np.argmin(usable.sum(axis=1)))  # a row with few usable pairs
-        assert usable[i].sum() < len(W) and np.isnan(p._preplan["R"][i][~usable[i]]).all()
-        p.removed[i] = True
-        p.cleanups = int(usable[i].sum())
-        np.testing.assert_array_equal(p._edges(p._preplan)[i], usable[i])
-        p._solve(p._preplan)  # refused NaN R before the fix
+        assert usable[i].sum() < len(W) and np.isnan(p.preplan["R"][i][~usable[i]]).all()
+        assert p.remove(i, every) == len(W) == p.cleanups  # re-solves: refused NaN R before the fix
+        assert p.remove(i, every) == 0 and p.cleanups == len(W)  # each edge is removed once
+        np.testing.assert_array_equal(p.usable(p.preplan)[i], usable[i])
         assert np.all(np.isfinite(p.v))
         s = W[i] + 0.01
         pv = p.pairs(s[None], True)
-        p.removed[int(np.argmax(pv["V"][0]))] = True  # every edge of s's nearest waypoint
+        p.remove(int(np.argmax(pv["V"][0])), every)  # every edge of s's nearest waypoint
+        np.testing.assert_array_equal(p.usable(pv), planner.usable_pairs(pv["V"] >= cutoff))
         assert np.isfinite(p.value(s)) and 0 <= p.act(s) < 2
 
 
 def test_cleanup_leaves_reached_waypoints_and_other_planners_alone():
     """Where every waypoint counts as reached (a huge delta) no edge ever fails: the planner
     with cleanup acts and estimates exactly as the one without; a new episode ends the
-    pursuit; without delta the cleanup is refused."""
+    pursuit; without delta the cleanup is refused, and so is a cleanup plan by the planner
+    of Algorithm 2 alone (make_planner chooses)."""
     agent, W = spread_agent(1)
     base = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True)
     s = np.full(4, 2.0, np.float32)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        p = planner.Planner(agent, W, (1.0, 1.0), replace(base, cleanup=0.5), delta=np.full(4, 1e9))
-        plain = planner.Planner(agent, W, (1.0, 1.0), base)
+        p = planner.make_planner(agent, W, (1.0, 1.0), replace(base, deadline_factor=0.5),
+                                 delta=np.full(4, 1e9))
+        plain = planner.make_planner(agent, W, (1.0, 1.0), base)
     for _ in range(50):
         assert p.act(s) == plain.act(s) and p.value(s) == plain.value(s)
-    assert p.cleanups == 0 and p._commit is not None
+    assert p.cleanups == 0 and p.pursuit is not None and p.steps == 50
     p.start_episode()
-    assert p._commit is None and p._step == 0
+    assert p.pursuit is None and p.steps == 0
     with pytest.raises(ValueError, match="delta"):
-        planner.Planner(agent, W, (1.0, 1.0), replace(base, cleanup=2.0))
+        planner.make_planner(agent, W, (1.0, 1.0), replace(base, deadline_factor=2.0))
+    with pytest.raises(ValueError, match="CleanupPlanner"):
+        planner.Planner(agent, W, (1.0, 1.0), replace(base, deadline_factor=2.0),
+                        delta=np.full(4, 1e9))
     for bad in (0, -1.0, float("inf"), "2"):
-        with pytest.raises(ValueError, match="cleanup"):
-            planner.PlanConfig(cleanup=bad)
-    with pytest.raises(ValueError, match="commit needs cleanup"):
+        with pytest.raises(ValueError, match="deadline_factor"):
+            planner.PlanConfig(deadline_factor=bad)
+    with pytest.raises(ValueError, match="commit needs deadline_factor"):
         planner.PlanConfig(commit=True)
 
 
