@@ -477,3 +477,40 @@ def exact_waypoint_value(R, V, max_iters=1000):
             return v, c
         c = np.where(better, np.argmax(Q, axis=1), c)
     raise RuntimeError("policy iteration did not terminate")
+
+
+# ---- shortest goal-reaching times of a deterministic MDP (appended) --------------------
+
+def successor_table(mdp):
+    """next[s, a]: the unique successor of s under a in a deterministic MDP (every row
+    P[s, a, :] a unit vector); a ValueError if some row is not."""
+    if not np.all((mdp.P == 0.0) | (mdp.P == 1.0)):
+        raise ValueError("the MDP is not deterministic")
+    return np.argmax(mdp.P, axis=2)
+
+
+def shortest_steps(mdp):
+    """d*(s, g) for every pair of a deterministic MDP, by breadth-first search: the least
+    T >= 1 such that some action sequence from s enters g at step T without entering a
+    terminal state before (entering g itself ends the episode, terminal or not), with
+    np.inf where no sequence does, and for a terminal start state. Then (Sec. 3.2)
+
+        V*_g(s) = gamma^{d*(s, g)}      (gamma^inf := 0),
+
+    the optimal value of the goal-reaching MDP M_g of the module docstring: s == g has
+    to re-enter g (T >= 1). Returns an (S, S) float array D[s, g]."""
+    nxt = successor_table(mdp)
+    S = mdp.S
+    D = np.full((S, S), np.inf)
+    for s in np.flatnonzero(~mdp.terminal):
+        level, seen, T = np.unique(nxt[s]), np.zeros(S, bool), 1
+        while level.size:
+            new = level[~seen[level]]
+            seen[new] = True
+            D[s, new] = T
+            live = new[~mdp.terminal[new]]  # an episode goes on only from non-terminal states
+            level, T = np.unique(nxt[live]), T + 1
+    return D
+
+
+__all__ += ["successor_table", "shortest_steps"]
