@@ -874,7 +874,7 @@ def replan(run_dir, episodes=20, jobs=0):
         more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
         raise SystemExit(_fail(f"no agent in {run_dir!r} can be replanned: {bad[paths[0]]}{more}"))
     tasks = [(p, env.spec.id, v, episodes) for v in PLANNERS for p in good]
-    _set_blas_threads(1)
+    _blas_threads_of_new_processes(1)
     results = []
     with ProcessPoolExecutor(jobs or os.cpu_count(), mp_context=get_context("spawn")) as pool:
         for task, future in [(t, pool.submit(replan_one, t)) for t in tasks]:
@@ -1042,7 +1042,7 @@ def bench_planning(quick, agent_path):
 
 def _in_process(fn, *args, threads=1, processes=1):
     """Run fn(*args) in `processes` fresh processes at once, each with `threads` BLAS threads."""
-    _set_blas_threads(threads)
+    _blas_threads_of_new_processes(threads)
     with ProcessPoolExecutor(processes, mp_context=get_context("spawn")) as pool:
         return [f.result() for f in [pool.submit(fn, *args) for _ in range(processes)]]
 
@@ -1220,7 +1220,7 @@ def make_executor(jobs, scheduler=None, threads=1):
         with client:
             yield client.get_executor()
         return
-    _set_blas_threads(threads)
+    _blas_threads_of_new_processes(threads)
     with ProcessPoolExecutor(jobs, mp_context=get_context("spawn"), initializer=_worker_init,
                              initargs=(os.getpid(),)) as pool:
         yield pool
@@ -1396,7 +1396,7 @@ def _openblas(function):
     return None
 
 
-def _set_blas_threads(n):
+def _blas_threads_of_new_processes(n):
     """BLAS threads of the processes spawned from now on (read when they import NumPy)."""
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(n)
