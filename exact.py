@@ -371,15 +371,13 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
     WF = np.concatenate([W, flag_states(grid, flags, rng)])
     tables = distances(grid, WF, delta)
     exact_WF = table_pair_values(grid, tables, WF, agent.cfg.gamma)
-    n, out = len(W), {}
+    n = len(W)
     starts = []
     for seed in seeds:
         env.reset(seed=seed)
         starts.append(np.array(env.unwrapped.state, np.float64))
-    opt = optimal_return(grid, np.array(starts), agent.cfg.gamma)[0]
-    controller = run_controller(grid, grid.flag, np.array(starts))
-    out["exact_optimal_return"] = float(opt.mean())
-    out["exact_controller_return"] = float(np.where(np.isfinite(controller), -controller, -200.0).mean())
+    flag = flag_error(grid, np.array(starts), agent.cfg.gamma)
+    out = {"exact_optimal_return": flag["optimal_mean"], "exact_controller_return": flag["realised_mean"]}
     for name, (exact_values, exact_actions, with_flags) in VARIANTS.items():
         m = len(WF) if with_flags else n
         exact_pv = {k: x[:m, :m] for k, x in exact_WF.items()}
