@@ -293,9 +293,9 @@ class DiagnosticPlanner(Planner):
 
     def __init__(self, agent, waypoints, reward_range, plan, preplanned, grid, tables, delta,
                  exact_values=False, exact_actions=False):
-        self.grid, self.tables = grid, tables
+        self.grid, self.tables, self.delta = grid, tables, delta
         self.exact_values, self.exact_actions = exact_values, exact_actions
-        super().__init__(agent, waypoints, reward_range, plan, preplanned=preplanned, delta=delta)
+        super().__init__(agent, waypoints, reward_range, plan, preplanned=preplanned)
 
     def pairs(self, S, targets):
         if self.exact_values:

@@ -36,7 +36,7 @@ class AgentConfig:
     tau: float = 5e-3                   # Polyak rate of the target networks
     epsilon: float = 0.05               # epsilon-greedy exploration while collecting
     goal_d: tuple = (1.0, 10.0)         # g = s + d delta z, d ~ Unif[1, 10]
-    her_k: int = 10                     # HER window K (Algorithm 1; not given in the paper);
+    her_window: int = 10                # HER window K (Algorithm 1; not given in the paper);
                                         # None: the whole goal episode (beyond the paper)
     her_p_keep: float = 0.5             # "on-policy and off-policy transitions with equal probability"
     clipped: bool = True                # TD3-style target (Eq. 6) and planner (Eq. 7); False: Eq. 5/3
@@ -45,9 +45,9 @@ class AgentConfig:
     # Beyond the paper (Sec. 5, "Goal-selection", "Exploration problem"); defaults = paper.
     goals: str = "local"                # "local" g = s + d delta z; "frontier"; "mixed"
     frontier_p: float = 0.5             # "mixed": probability of a frontier goal
-    goal_chain: bool = False            # after reaching g, continue from there (no reset)
+    chain: bool = False                 # after reaching g, continue from there (no reset)
     # Beyond the paper: train on the pairs the planner asks about (README, "Beyond the paper").
-    random_goal_p: float = 0.0          # share of minibatch goals drawn uniformly from the buffer
+    random_goals: float = 0.0           # share of minibatch goals drawn uniformly from the buffer
     critics: int = 1                    # independent (Q, R) pairs with their targets (SoRB: 3)
 
     def __post_init__(self):
@@ -56,10 +56,11 @@ class AgentConfig:
             (0 < self.gamma < 1, f"gamma must lie in (0, 1), got {self.gamma}"),
             (self.goals in ("local", "frontier", "mixed"),
              f"goals must be 'local', 'frontier' or 'mixed', got {self.goals!r}"),
-            (self.her_k is None or self.her_k >= 1, f"her_k must be None or >= 1, got {self.her_k}"),
-            (0 <= self.her_p_keep <= 1 and 0 <= self.frontier_p <= 1 and 0 <= self.random_goal_p <= 1
+            (self.her_window is None or self.her_window >= 1,
+             f"her_window must be None or >= 1, got {self.her_window}"),
+            (0 <= self.her_p_keep <= 1 and 0 <= self.frontier_p <= 1 and 0 <= self.random_goals <= 1
              and 0 <= self.epsilon <= 1,
-             "her_p_keep, frontier_p, random_goal_p and epsilon are probabilities in [0, 1]"),
+             "her_p_keep, frontier_p, random_goals and epsilon are probabilities in [0, 1]"),
             (self.batch_size >= 1 and self.buffer_size >= 1 and self.delta_steps >= 1,
              "batch_size, buffer_size and delta_steps must be positive"),
             (self.lr > 0 and 0 <= self.tau <= 1, f"need lr > 0 and tau in [0, 1], got {self.lr}, {self.tau}"),
@@ -339,7 +340,7 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, sta
     (or `max_steps`), an update after every step; then relabel and store.
 
     Returns (steps, reached_goal, next_start): next_start is the state to continue from
-    when the goal was reached and cfg.goal_chain is set, else None (a terminal or
+    when the goal was reached and cfg.chain is set, else None (a terminal or
     truncated state is never carried into a new goal episode)."""
     cfg = agent.cfg
     if start is None:
@@ -359,16 +360,16 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, sta
         terminals.append(terminated)
         if learn and len(buffer) >= cfg.batch_size:
             batch = buffer.sample(cfg.batch_size, rng)
-            if cfg.random_goal_p > 0:
-                random_goals(batch, buffer, cfg.random_goal_p, rng, reach)
+            if cfg.random_goals > 0:
+                random_goals(batch, buffer, cfg.random_goals, rng, reach)
             agent.update(batch)
         hit = bool(reach(s, g))
         ended = terminated or truncated
         if hit or ended or (max_steps is not None and len(actions) >= max_steps):
             break
-    store_episode(buffer, states, actions, rewards, terminals, g, cfg.her_k, rng, reach,
+    store_episode(buffer, states, actions, rewards, terminals, g, cfg.her_window, rng, reach,
                   cfg.her_p_keep)
-    return len(actions), hit, (s if cfg.goal_chain and hit and not ended else None)
+    return len(actions), hit, (s if cfg.chain and hit and not ended else None)
 
 
 def dqn_episode(env, agent, buffer, rng, max_steps=None, learn=True):

@@ -213,14 +213,11 @@ class Planner:
     keeps the k nearest of each row's usable pairs. `preplanned`: step 1 done already
     (`pair_values(agent, W, W)` with targets, holding every pair this planner reads),
     shared between variants; `all_pairs`: every network on every pair, as a reference.
-    `delta`: the reach test's scale (`gcplan.reached`) for the planners that follow
-    segments (`CleanupPlanner`, exact.DiagnosticPlanner).
     """
 
     def __init__(self, agent, waypoints, reward_range=None, plan=None, preplanned=None,
-                 chunk_pairs=4096, all_pairs=False, delta=None):
+                 chunk_pairs=4096, all_pairs=False):
         self.agent, self.chunk_pairs, self.all_pairs = agent, chunk_pairs, all_pairs
-        self.delta = delta
         self.plan = plan = PlanConfig() if plan is None else plan
         self.gamma, self.targets = agent.cfg.gamma, agent.cfg.clipped
         if plan.bounds and reward_range is None:
@@ -366,8 +363,8 @@ class CleanupPlanner(Planner):
             raise ValueError("the cleanup needs delta, the scale of the reach test")
         self.cleanups = 0  # the edges removed so far
         algorithm2 = replace(plan, deadline_factor=None, commit=False)  # Planner refuses these
-        super().__init__(agent, waypoints, reward_range, algorithm2, delta=delta, **kw)
-        self.plan = plan
+        super().__init__(agent, waypoints, reward_range, algorithm2, **kw)
+        self.plan, self.delta = plan, delta
         self.removed = np.zeros((len(self.W),) * 2, bool)  # removed[i, j]: the edge (w_i, w_j)
 
     def _solve(self, pv):
@@ -435,11 +432,13 @@ class CleanupPlanner(Planner):
         return j, pv
 
 
-def make_planner(agent, waypoints, reward_range=None, plan=None, **kw):
+def make_planner(agent, waypoints, reward_range=None, plan=None, delta=None, **kw):
     """The planner of the variant `plan` (the arguments of Planner): a CleanupPlanner if
-    the plan cleans up failed edges (a deadline_factor), else a Planner."""
-    cleans_up = plan is not None and plan.deadline_factor is not None
-    return (CleanupPlanner if cleans_up else Planner)(agent, waypoints, reward_range, plan, **kw)
+    the plan cleans up failed edges (a deadline_factor), which needs `delta`, the reach
+    test's scale; else a Planner."""
+    if plan is not None and plan.deadline_factor is not None:
+        return CleanupPlanner(agent, waypoints, reward_range, plan, delta=delta, **kw)
+    return Planner(agent, waypoints, reward_range, plan, **kw)
 
 
 # ---- beyond the paper: the generalised backup, and the speed tricks ---------------------

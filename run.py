@@ -29,7 +29,6 @@ import multiprocessing
 import os
 import platform
 import re
-import shutil
 import signal
 import sys
 import tempfile
@@ -38,7 +37,7 @@ import time
 import tracemalloc
 import traceback
 import warnings
-from concurrent.futures import ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields, replace
 from importlib.metadata import version
@@ -121,8 +120,9 @@ PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread
 
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
-    # MountainCar keeps the paper's training until BEYOND is measured there (RESULTS.md)
-    "mountaincar": dict(steps=100_000, eval_every=10_000, seeds=3),
+    # MountainCar: frontier goals and chaining without buffer goals, the setting of its
+    # decomposition (RESULTS.md), for the 200k steps of the paper's Fig. 1d
+    "mountaincar": dict(steps=200_000, eval_every=25_000, seeds=5, goals="frontier", chain=True),
 }
 
 
@@ -151,7 +151,9 @@ PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
 # ---- Algorithm 1's loop and the evaluation of Sec. 4 ---------------------------------
 
 def train_method(method, s, seed, delta, out):
-    """Train one method for s.steps environment steps, evaluating every s.eval_every."""
+    """Algorithm 1's loop for one method: s.steps environment steps (one update each),
+    with the evaluation of Sec. 4 every s.eval_every; returns the metric rows, which each
+    evaluation also appends to the job's CSV (`job_csv`) in the run folder `out`."""
 
     env, eval_env = gym.make(ENVS[s.env]), gym.make(ENVS[s.env])
     cfg = make_config(s, method)
@@ -160,17 +162,13 @@ def train_method(method, s, seed, delta, out):
     state_dim = env.observation_space.shape[0]
     agent = Agent(state_dim, env.action_space.n, cfg, rng, goal_conditioned=method != "dqn")
     buffer = ReplayBuffer(min(cfg.buffer_size, s.steps), state_dim)
-    rows, latest, step, next_eval, start = [], {}, 0, s.eval_every, None
-    best = None  # the best possible gc return on the paper's goals, a property of the task
-    if method == "planner" and s.env == "cartpole" and s.oracle_goals:
-        best = best_gc_return(eval_env, delta, np.random.default_rng([seed, 4]), s.oracle_goals,
-                              gamma=cfg.gamma, d_range=cfg.goal_d)
-    t0 = last_sent = time.time()
-    while step < s.steps:
+    best = oracle(method, s, eval_env, delta, seed, cfg)
+    rows, step, next_eval, start = [], 0, s.eval_every, None
+    while step < s.steps and not stop_requested(out):
         budget = min(next_eval, s.steps) - step
         if method == "dqn":
             n, _ = dqn_episode(env, agent, buffer, rng, max_steps=budget)
-        else:  # start: where a goal chain goes on (cfg.goal_chain), None for a reset
+        else:  # start: where a goal chain goes on (cfg.chain), None for a reset
             n, _, start = goal_episode(env, agent, buffer, delta, rng, max_steps=budget,
                                        start=start)
         step += n
@@ -179,22 +177,29 @@ def train_method(method, s, seed, delta, out):
             # waypoints are drawn alike, and plan episodes start from the same states.
             results, waypoints = evaluate(method, agent, buffer, eval_env, delta, s,
                                           np.random.default_rng([seed, 3, step]))
-            if best is not None:
-                results[method]["gc_return_best"] = best
-            new = [dict(seed=seed, method=name, step=step, metric=m, value=v)
-                   for name, metrics in results.items() for m, v in metrics.items()]
-            if waypoints is not None:
+            results[method].update(best)
+            rows += record(results, out, seed, method, step)
+            if waypoints is not None:  # the agent, to plan again (`python run.py replan`)
                 agent.save(os.path.join(out, f"seed{seed}_{method}.npz"), waypoints=waypoints,
                            delta=delta, reward_range=buffer.reward_range())
-            rows += new
-            latest = results[method]
-            _send("rows", rows=new)
             next_eval += s.eval_every
-        now = time.time()
-        if now - last_sent > 0.5 or step >= s.steps:
-            _send("progress", seed=seed, method=method, step=step, total=s.steps,
-                  sps=step / max(now - t0, 1e-9), latest=latest)
-            last_sent = now
+    return rows
+
+
+def oracle(method, s, env, delta, seed, cfg):
+    """CartPole's best possible gc return on the paper's goals (`exact.best_gc_return`), a
+    property of the task, as {"gc_return_best": value} for `planner`; else {}."""
+    if method != "planner" or s.env != "cartpole" or not s.oracle_goals:
+        return {}
+    return {"gc_return_best": best_gc_return(env, delta, np.random.default_rng([seed, 4]),
+                                             s.oracle_goals, gamma=cfg.gamma, d_range=cfg.goal_d)}
+
+
+def record(results, out, seed, method, step):
+    """One evaluation's {method: metrics} as metric rows, appended to the job's CSV."""
+    rows = [dict(seed=seed, method=name, step=step, metric=m, value=v)
+            for name, metrics in results.items() for m, v in metrics.items()]
+    append_rows(job_csv(out, seed, method), rows)
     return rows
 
 
@@ -300,8 +305,8 @@ def make_config(s, method):
     if method == "planner_paper":
         return AgentConfig(hidden=tuple(s.hidden))
     return AgentConfig(hidden=tuple(s.hidden), clipped=method != "planner_noclip", goals=s.goals,
-                       goal_chain=s.chain, her_k=s.her_window or None,
-                       random_goal_p=s.random_goals, critics=1 if method == "dqn" else s.critics)
+                       chain=s.chain, her_window=s.her_window or None,
+                       random_goals=s.random_goals, critics=1 if method == "dqn" else s.critics)
 
 
 def plan_config(s, method):
@@ -319,7 +324,8 @@ def plan_config(s, method):
 def run_experiment(s, out, scheduler=None):
     """Run every (seed, method) job on an executor (make_executor: at most s.jobs local
     processes, or the Dask cluster at `scheduler`; the goal-conditioned agents, which take
-    longest, first), writing metrics.csv as evaluations finish. Figures and summary.md are
+    longest, first); each job appends its rows to its CSV, merged into metrics.csv as they
+    come. Figures and summary.md are
     drawn from whatever was measured, also after an interruption or failed jobs. Returns
     the exit code: 128 + the signal if interrupted, 1 if a job failed, else 0."""
     methods = methods_of(s)
@@ -605,8 +611,10 @@ def write_report(out, config):
 
 def report(run_dir):
     """python run.py report RUN: redraw the figures and summary.md of a run folder from
-    its metrics.csv and config.json (e.g. after a run that ended before drawing them)."""
+    its jobs' rows (merged into metrics.csv again) and config.json, e.g. after a run that
+    was killed before drawing them."""
     try:
+        merge_rows(run_dir)
         text, figures = write_report(run_dir, _run_config(run_dir))
     except (OSError, ValueError) as e:
         raise SystemExit(_fail(f"cannot report on {run_dir!r}: {e}"))
@@ -816,13 +824,14 @@ def replan_one(task):
 
     path, env_id, variant, episodes = task
     agent, arrays = Agent.load(path)
+    plan = PLANNERS[variant]
     planner, runs, preplan = plan_episodes(
-        agent, PLANNERS[variant], arrays["waypoints"], tuple(arrays["reward_range"]),
+        agent, plan, arrays["waypoints"], tuple(arrays["reward_range"]),
         gym.make(env_id), [10_000 + i for i in range(episodes)], arrays["delta"])
     return {"path": path, "variant": variant, "return": runs[:, 0].mean(),
             "worst": runs[:, 0].min(), "true": runs[:, 1].mean(), "estimate": runs[:, 2].mean(),
             "converged": bool(planner.info["converged"]), "preplan_s": preplan,
-            "cleanups": getattr(planner, "cleanups", 0)}
+            "cleanups": planner.cleanups if plan.deadline_factor is not None else 0}
 
 
 def _check_agent(path, env):
@@ -1141,61 +1150,46 @@ def _blas_name():
 # ---- where the jobs run: local processes or a Dask cluster, reporting through files ----
 
 def _run_jobs(tasks, out, pool, stopped):
-    """Submit every task to the executor `pool` and copy the rows the jobs write to metrics.csv,
-    showing their progress, until all have ended or a signal came (`stopped`); then the
-    jobs not started are cancelled and the running ones ended. Returns the failed jobs as
-    (seed, method, traceback)."""
-    keys = [(spec["seed"], spec["method"]) for spec in tasks]
-    offsets, shown, progress, failed = dict.fromkeys(keys, 0), {}, Progress(), []
-    local = isinstance(pool, ProcessPoolExecutor)
+    """Submit every task to the executor `pool` and wait for the jobs, merging their rows
+    into metrics.csv and showing each new evaluation, until all have ended or a signal
+    came (`stopped`); then the jobs not started are cancelled and the running ones ended.
+    Returns the failed jobs as (seed, method, traceback)."""
     os.makedirs(os.path.join(out, JOBS))
-    with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
-        writer = csv.DictWriter(f, ["seed", "method", "step", "metric", "value"])
-        writer.writeheader()
-        f.flush()  # the header marks the jobs as submitted
+    futures = {pool.submit(run_job, spec): (spec["seed"], spec["method"]) for spec in tasks}
+    pending, failed, local = set(futures), [], isinstance(pool, ProcessPoolExecutor)
+    sizes, shown, t0 = {}, set(), time.time()
 
-        def collect(show=True):  # what the jobs have written since the last call
-            for key in keys:
-                rows_path, progress_path = _job_files(out, *key)
-                lines, offsets[key] = _new_lines(rows_path, offsets[key])
-                for rows in map(json.loads, lines):
-                    writer.writerows(rows)
-                    f.flush()
-                    if show:
-                        progress.evaluated(key, rows)
-                try:
-                    with open(progress_path) as p:
-                        text = p.read()
-                except FileNotFoundError:
-                    continue
-                if show and text != shown.get(key):
-                    shown[key] = text
-                    progress.update(key, json.loads(text))
-
-        futures = {pool.submit(run_job, spec): key for spec, key in zip(tasks, keys)}
-        pending = set(futures)
-        try:
-            while pending and not stopped:
-                done, pending = wait(pending, timeout=0.2)
-                collect()
-                for future in done:
-                    error = None if stopped else _error(future)  # a worker ended by the signal
-                    if error:
-                        failed.append((*futures[future], error))
-        finally:
-            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a second Ctrl-C
-                signal.signal(sig, signal.SIG_IGN)  # must not cut writing what was measured
-            if pending:
-                open(os.path.join(out, JOBS, "stop"), "w").close()  # seen at a job's next report
-                if local:  # local jobs end at once; the pool then fails their futures itself
-                    for p in multiprocessing.active_children():  # (a cancelled one would race it)
-                        p.terminate()
-                else:
-                    for future in pending:
-                        future.cancel()
-        collect(show=False)
+    def merge():  # metrics.csv again if a job has written rows; their new evaluations shown
+        now = {path: os.path.getsize(path) for path in glob.glob(job_csv(out, "*", "*"))}
+        if now != sizes:
+            sizes.update(now)
+            for rows in merge_rows(out).values():
+                for step, evaluation in itertools.groupby(rows, key=lambda r: r["step"]):
+                    if (rows[0]["seed"], rows[0]["method"], step) not in shown:
+                        shown.add((rows[0]["seed"], rows[0]["method"], step))
+                        print(progress_line(list(evaluation), (time.time() - t0) / 60), flush=True)
+    try:
+        while pending and not stopped:  # the timeout: a signal is acted on within 0.5 s
+            done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            for future in done:
+                error = None if stopped else _error(future)  # a worker ended by the signal
+                if error:
+                    failed.append((*futures[future], error))
+            merge()
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a second Ctrl-C
+            signal.signal(sig, signal.SIG_IGN)  # must not cut writing what was measured
+        if pending:
+            open(_stop_file(out), "w").close()  # a job on a cluster ends at its next episode
+            if local:  # local jobs end at once; the pool then fails their futures itself
+                for p in multiprocessing.active_children():  # (a cancelled one would race it)
+                    p.terminate()
+            else:
+                for future in pending:
+                    future.cancel()
+        merge_rows(out)
     if local or not pending:  # jobs still running on a cluster must see the stop file
-        shutil.rmtree(os.path.join(out, JOBS))
+        _remove(_stop_file(out))
     return failed
 
 
@@ -1240,100 +1234,78 @@ def _worker_init(parent):
     threading.Thread(target=watch, daemon=True).start()
 
 
-JOBS = ".jobs"  # the run folder's subfolder where running jobs leave rows and progress
-
-
-_job = threading.local()  # the job this thread runs (a Dask worker runs several at once)
-
-
-def _send(kind, **message):
-    """A job's new metric rows ("rows") or its progress ("progress"), from train_method."""
-    report = getattr(_job, "report", None)
-    if report is not None:
-        report(kind, message)
-
-
-class _Stopped(Exception):
-    """The run was interrupted: a job that runs on a cluster ends at its next report."""
-
-
-def _job_files(out, seed, method):
-    base = os.path.join(out, JOBS, f"seed{seed}_{method}")
-    return base + ".rows", base + ".progress"
+JOBS = "jobs"  # the run folder's subfolder of the jobs' rows, one CSV per (seed, method)
+FIELDS = ("seed", "method", "step", "metric", "value")
 
 
 def run_job(spec):
-    """One (seed, method) job, wherever it runs: run_method, with its rows appended to
-    its own file in the run folder as each evaluation finishes and its progress rewritten
-    beside them, for the main process to read."""
-    rows_path, progress_path = _job_files(spec["out"], spec["seed"], spec["method"])
-    stop_path = os.path.join(spec["out"], JOBS, "stop")
-
-    def report(kind, message):
-        if os.path.exists(stop_path):
-            raise _Stopped
-        if kind == "rows":
-            with open(rows_path, "a") as f:
-                f.write(json.dumps(message["rows"]) + "\n")
-        else:
-            atomic_write(progress_path, json.dumps(message))
-
-    _job.report = report
+    """One (seed, method) job, wherever it runs: `run_method` with the BLAS threads that
+    its executor gives it. Its rows are in its CSV (`job_csv`)."""
     set_blas_threads(spec.get("blas_threads", 1))
-    try:
-        run_method(spec)
-    except _Stopped:
-        pass
-    finally:
-        _job.report = None
+    run_method(spec)
 
 
-def _new_lines(path, offset):
-    """The complete lines written to path after byte `offset`, and the offset after them."""
+def job_csv(out, seed, method):
+    return os.path.join(out, JOBS, f"seed{seed}_{method}.csv")
+
+
+def append_rows(path, rows):
+    """Append metric rows to the CSV at `path`, its header first if it is new."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    new = not os.path.exists(path)
+    with open(path, "a", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
+
+
+def merge_rows(out):
+    """metrics.csv of the run folder `out`: the rows of every job's CSV, one job after
+    another, leaving out a last line cut short by a kill; returns {job CSV: its rows}.
+    A folder without the jobs' CSVs (a run from before them) keeps its metrics.csv."""
+    if not os.path.isdir(os.path.join(out, JOBS)):
+        return {}
+    jobs = {}
+    for path in sorted(glob.glob(job_csv(out, "*", "*"))):
+        with open(path, newline="") as f:
+            text = f.read()
+        jobs[path] = list(csv.DictReader(io.StringIO(text[:text.rfind("\n") + 1])))
+    merged = io.StringIO()
+    writer = csv.DictWriter(merged, FIELDS)
+    writer.writeheader()
+    for rows in jobs.values():
+        writer.writerows(rows)
+    atomic_write(os.path.join(out, "metrics.csv"), merged.getvalue())
+    return jobs
+
+
+def _stop_file(out):
+    return os.path.join(out, JOBS, "stop")
+
+
+def stop_requested(out):
+    """Whether the run in the folder `out` was interrupted (`_run_jobs`)."""
+    return os.path.exists(_stop_file(out))
+
+
+def _remove(path):
     try:
-        with open(path, "rb") as f:
-            f.seek(offset)
-            data = f.read()
+        os.remove(path)
     except FileNotFoundError:
-        return [], offset
-    end = data.rfind(b"\n") + 1
-    return data[:end].decode().splitlines(), offset + end
+        pass
 
 
-class Progress:
-    """One line per (seed, method) started, rewritten in place on a terminal; elsewhere a
-    line per finished evaluation."""
-
-    def __init__(self, stream=sys.stdout):
-        self.stream, self.lines, self.latest, self.drawn = stream, {}, {}, 0
-        self.tty = stream.isatty()
-
-    def update(self, key, m):
-        eta = (m["total"] - m["step"]) / max(m["sps"], 1e-9)
-        self.lines[key] = (f"seed {m['seed']}  {m['method']:<14} {m['step']:>7}/{m['total']}"
-                           f"  {m['sps']:6.0f} steps/s  ETA {eta / 60:5.1f} min  "
-                           f"{self.latest.get(key, '')}")
-        if self.tty:
-            self.stream.write("\x1b[F" * self.drawn)
-            for k in sorted(self.lines):
-                self.stream.write("\x1b[2K" + self.lines[k] + "\n")
-            self.drawn = len(self.lines)
-            self.stream.flush()
-
-    def evaluated(self, key, rows):
-        self.latest[key] = _labelled(rows)
-        if not self.tty and rows:
-            print(f"seed {key[0]}  {key[1]:<14} step {rows[0]['step']:>7}  {self.latest[key]}",
-                  file=self.stream, flush=True)
-
-
-def _labelled(rows):
-    """The returns of one evaluation, each after the method or planner it belongs to."""
+def progress_line(rows, minutes):
+    """One evaluation's line of progress: the job, its step, the returns of each method or
+    planner variant it evaluated, and the minutes since the run started."""
     by_method = {}
     for r in rows:
         if r["metric"] in ("external_return", "gc_return"):
-            by_method.setdefault(r["method"], []).append(f"{r['metric']} {r['value']:.4g}")
-    return "; ".join(f"{method} {' '.join(values)}" for method, values in by_method.items())
+            by_method.setdefault(r["method"], []).append(f"{r['metric']} {float(r['value']):.4g}")
+    returns = "; ".join(f"{method} {' '.join(values)}" for method, values in by_method.items())
+    return (f"seed {rows[0]['seed']}  {rows[0]['method']:<14} step {rows[0]['step']:>7}  "
+            f"{returns}  ({minutes:.1f} min)")
 
 
 # ---- the machine a result comes from -------------------------------------------------

@@ -483,7 +483,7 @@ def test_goal_episode_cartpole():
     limit = 12  # a short time limit, so some episodes end by truncation
     env = gym.make("CartPole-v1", max_episode_steps=limit)
     rng = np.random.default_rng(0)
-    cfg = AgentConfig(hidden=(16,), batch_size=8, her_k=4, epsilon=0.3)
+    cfg = AgentConfig(hidden=(16,), batch_size=8, her_window=4, epsilon=0.3)
     agent = Agent(4, 2, cfg, rng)
     delta = goal_scale(env, rng, steps=300)
     buf = ReplayBuffer(5000, 4)
@@ -501,7 +501,7 @@ def test_goal_episode_cartpole():
         # goals: one common episode goal, or a state t' in [t+1, t+K] of this episode
         states = np.concatenate([buf.s[lo:hi], buf.s2[hi - 1:hi]])
         from_episode = np.array([any(np.array_equal(g[t], states[u])
-                                     for u in range(t + 1, min(t + cfg.her_k, steps) + 1))
+                                     for u in range(t + 1, min(t + cfg.her_window, steps) + 1))
                                  for t in range(steps)])
         others = g[~from_episode]
         if len(others):
@@ -664,13 +664,13 @@ def test_choose_goal_strategies():
 
 @pytest.mark.parametrize("chain", [False, True])
 def test_goal_chaining_continues_only_from_reached_goals(chain):
-    """With goal_chain, an episode that reached its goal hands its last state on and the
+    """With chain, an episode that reached its goal hands its last state on and the
     next goal episode starts there (no reset); an episode that ended by termination or
-    the time limit hands nothing on. Without goal_chain every episode resets."""
+    the time limit hands nothing on. Without chain every episode resets."""
     limit = 30
     env = gym.make("CartPole-v1", max_episode_steps=limit)
     rng = np.random.default_rng(3)
-    agent = Agent(4, 2, AgentConfig(hidden=(8,), batch_size=4, goal_chain=chain), rng)
+    agent = Agent(4, 2, AgentConfig(hidden=(8,), batch_size=4, chain=chain), rng)
     delta = np.array([0.3, 0.3, 0.05, 0.3], np.float32)  # many goals reached, not all
     buf = ReplayBuffer(5000, 4)
     start, elapsed, ends = None, 0, []
@@ -707,8 +707,8 @@ def test_update_refuses_a_diverged_loss_and_leaves_the_networks_alone():
 
 
 @pytest.mark.parametrize("field, value", [
-    ("goals", "fronteir"), ("gamma", 1.0), ("gamma", 0.0), ("her_k", 0),
-    ("random_goal_p", 1.5), ("epsilon", -0.1), ("batch_size", 0), ("lr", 0.0), ("critics", 0),
+    ("goals", "fronteir"), ("gamma", 1.0), ("gamma", 0.0), ("her_window", 0),
+    ("random_goals", 1.5), ("epsilon", -0.1), ("batch_size", 0), ("lr", 0.0), ("critics", 0),
     ("critics", 2.0)])
 def test_config_refuses_values_that_would_silently_mean_something_else(field, value):
     with pytest.raises(ValueError, match=field.split("_")[0]):

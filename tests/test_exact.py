@@ -377,7 +377,7 @@ def test_the_decomposition_with_both_parts_learned_is_the_planner(env, grid, del
     and, on every state of an episode, takes the same action as planner.Planner."""
     agent = small_agent()
     W = waypoints[:24]
-    plain = planner.Planner(agent, W, (-1.0, -1.0), DEFAULT_PLAN, delta=delta)
+    plain = planner.Planner(agent, W, (-1.0, -1.0), DEFAULT_PLAN)
     diag = exact.DiagnosticPlanner(agent, W, (-1.0, -1.0), DEFAULT_PLAN, None, grid,
                                    exact.distances(grid, W, delta), delta)
     np.testing.assert_array_equal(diag.v, plain.v)

@@ -398,7 +398,8 @@ def test_report_after_a_kill_midway(run_copy):
     for key in ("wall_seconds", "interrupted", "failed"):
         config.pop(key)
     (run_copy / "config.json").write_text(json.dumps(config))
-    with open(run_copy / "metrics.csv", "a") as f:
+    (run_copy / "metrics.csv").unlink()  # the main process was killed before merging
+    with open(run.job_csv(run_copy, 1, "planner"), "a") as f:
         f.write("1,planner,900,external_return,49")
     assert run.report(str(run_copy)) == 0
     summary = (run_copy / "summary.md").read_text()

@@ -224,7 +224,7 @@ def searched_distance(env, s, g, delta, horizon):
 def train(env, delta, steps, seed, cfg=None):
     """Algorithm 1 as `gcplan.goal_episode` runs it: goal episodes (reset, local goal,
     epsilon-greedy pi_g until reached or truncated, one `Agent.update` per step, then HER
-    relabeling by `replay.store_episode` with cfg.her_k and cfg.her_p_keep) until `steps`
+    relabeling by `replay.store_episode` with cfg.her_window and cfg.her_p_keep) until `steps`
     environment steps; every random draw from np.random.default_rng(seed)."""
     cfg = cfg or AgentConfig(hidden=HIDDEN)
     rng = np.random.default_rng(seed)

@@ -161,7 +161,7 @@ def test_lemma1_finite_plans(seed, mc_seed, S, A, gamma, n_terminal, L, random_p
     """For a finite plan (s_0, ..., s_L) executed with goal policies in a stochastic MDP
     with terminal states: the exact return of the execution (augmented chain over
     (state, stage)) equals the Eq. 1 recursion R(p) = R_{s_1}(s_0) + V_{s_1}(s_0) R(p')
-    on the tabular R_g, V_g, and a Monte-Carlo estimate agrees within 5 standard errors.
+    on the tabular R_g, V_g, and a Monte-Carlo estimate agrees within a confidence bound.
     Lemma 1 holds for any goal policies, so random ones are used half of the time."""
     rng = np.random.default_rng(seed)
     mdp = T.random_stochastic_mdp(rng, S, A, n_terminal)
@@ -173,8 +173,11 @@ def test_lemma1_finite_plans(seed, mc_seed, S, A, gamma, n_terminal, L, random_p
     lemma = T.finite_plan_return_lemma1(wp.R, wp.V, plan)
     assert exact == pytest.approx(lemma, rel=1e-9, abs=1e-12)
     G = T.simulate_plan(mdp, wp.policies, plan, gamma, 2000, mc_seed)
-    se = G.std(ddof=1) / np.sqrt(len(G))
-    assert abs(G.mean() - exact) <= 5 * se + 1e-9
+    # The empirical Bernstein bound (Maurer & Pontil 2009), failing with probability <=
+    # 1e-6: a sample's standard error alone is 0 when a rare transition never occurs.
+    span, log_term, n = 2 * np.abs(mdp.r).max() / (1 - gamma), np.log(3 / 1e-6), len(G)
+    bound = np.sqrt(2 * G.var(ddof=1) * log_term / n) + 3 * span * log_term / n
+    assert abs(G.mean() - exact) <= bound + 1e-9
 
 
 @settings(max_examples=60, **SETTINGS)
@@ -1078,8 +1081,7 @@ def test_cleanup_leaves_reached_waypoints_and_other_planners_alone():
     with pytest.raises(ValueError, match="delta"):
         planner.make_planner(agent, W, (1.0, 1.0), replace(base, deadline_factor=2.0))
     with pytest.raises(ValueError, match="CleanupPlanner"):
-        planner.Planner(agent, W, (1.0, 1.0), replace(base, deadline_factor=2.0),
-                        delta=np.full(4, 1e9))
+        planner.Planner(agent, W, (1.0, 1.0), replace(base, deadline_factor=2.0))
     for bad in (0, -1.0, float("inf"), "2"):
         with pytest.raises(ValueError, match="deadline_factor"):
             planner.PlanConfig(deadline_factor=bad)

@@ -3,9 +3,9 @@ saved agents plan again without retraining, a seed is deterministic, and bad inp
 a one-line error with exit code 2."""
 import argparse
 import csv
-import io
 import json
 import os
+import pathlib
 import signal
 import subprocess
 import sys
@@ -233,11 +233,12 @@ def test_a_used_run_folder_is_refused(quick_run):
     """A second run into a finished run's folder would overwrite part of it and leave the
     rest: it is refused, and nothing in the folder changes."""
     out, _ = quick_run
-    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    files = lambda: {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    before = files()
     proc = _run("cartpole", "--quick", "--seeds", "1", "--out", str(out))
     assert proc.returncode == 2
     assert proc.stderr == f"run.py: error: output folder {str(out)!r} is not empty: give a new one with --out\n"
-    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert files() == before
 
 
 def test_default_run_folders_never_collide(tmp_path, monkeypatch):
@@ -284,13 +285,30 @@ def test_another_gymnasium_env_runs_with_the_seeds_given(tmp_path):
 
 
 def test_progress_names_the_method_of_every_number():
-    stream = io.StringIO()
     rows = [dict(seed=4, method=m, step=300, metric=k, value=v) for m, k, v in (
         ("planner", "external_return", 16.5), ("planner", "gc_return", 0.0098),
         ("planner", "plan_seconds", 2.0), ("planner:paper", "external_return", 40.0))]
-    run.Progress(stream).evaluated((4, "planner"), rows)
-    assert stream.getvalue() == ("seed 4  planner        step     300  planner external_return 16.5 "
-                                 "gc_return 0.0098; planner:paper external_return 40\n")
+    assert run.progress_line(rows, minutes=2.04) == (
+        "seed 4  planner        step     300  planner external_return 16.5 gc_return 0.0098; "
+        "planner:paper external_return 40  (2.0 min)")
+
+
+def test_the_jobs_rows_merge_into_metrics_csv_leaving_out_a_cut_line(tmp_path):
+    """Each job appends its rows to its own CSV; metrics.csv is their merge, without a
+    last line that a kill cut short, and grows as jobs append more."""
+    rows = lambda seed, step: [dict(seed=seed, method="dqn", step=step, metric="external_return",
+                                    value=step / 10)]
+    run.append_rows(run.job_csv(tmp_path, 0, "dqn"), rows(0, 100))
+    run.append_rows(run.job_csv(tmp_path, 1, "dqn"), rows(1, 100))
+    with open(run.job_csv(tmp_path, 1, "dqn"), "a") as f:
+        f.write("1,dqn,200,external_ret")  # a kill in the middle of a write
+    run.merge_rows(tmp_path)
+    assert run.read_metrics(tmp_path / "metrics.csv") == {
+        ("dqn", "external_return"): {0: ([100], [10.0]), 1: ([100], [10.0])}}
+    run.append_rows(run.job_csv(tmp_path, 0, "dqn"), rows(0, 200))
+    run.merge_rows(tmp_path)
+    assert run.read_metrics(tmp_path / "metrics.csv")[("dqn", "external_return")][0] == (
+        [100, 200], [10.0, 20.0])
 
 
 def _start(out, *args):
@@ -309,6 +327,11 @@ def _wait_for(path, lines=1):
     while not (path.exists() and len(path.read_text().splitlines()) >= lines):
         assert time.time() < deadline, f"no {path} with {lines} lines"
         time.sleep(0.1)
+
+
+def _wait_for_rows(out):
+    """Until the first evaluation of seed 0's `planner` job is in its CSV."""
+    _wait_for(pathlib.Path(run.job_csv(out, 0, "planner")), 2)
 
 
 def _descendants(pid):
@@ -355,7 +378,7 @@ def test_an_interrupted_run_keeps_what_it_measured(tmp_path, sig):
     still writes the summary and figures from the rows measured; exit code 128 + signal."""
     out = tmp_path / "run"
     proc = _start(out, "--eval-every", "100", "--jobs", "2")
-    _wait_for(out / "metrics.csv", 2)
+    _wait_for_rows(out)
     workers = _descendants(proc.pid)
     proc.send_signal(sig)
     assert proc.wait(timeout=60) == 128 + sig, proc.stderr.read()
@@ -371,7 +394,7 @@ def test_an_interrupted_run_keeps_what_it_measured(tmp_path, sig):
 def test_a_second_ctrl_c_still_writes_what_was_measured(tmp_path):
     out = tmp_path / "run"
     proc = _start(out, "--eval-every", "100")
-    _wait_for(out / "metrics.csv", 2)
+    _wait_for_rows(out)
     proc.send_signal(signal.SIGINT)
     time.sleep(0.4)
     proc.send_signal(signal.SIGINT)
@@ -379,13 +402,13 @@ def test_a_second_ctrl_c_still_writes_what_was_measured(tmp_path):
     assert "Traceback" not in proc.stderr.read()
     assert json.loads((out / "config.json").read_text())["interrupted"] is True
     assert "interrupted" in (out / "summary.md").read_text()
-    assert (out / "external_return.png").exists() and not (out / run.JOBS).exists()
+    assert (out / "external_return.png").exists() and not (out / run.JOBS / "stop").exists()
 
 
 def test_ctrl_c_before_the_first_evaluation_exits_130(tmp_path):
     out = tmp_path / "run"
     proc = _start(out, "--eval-every", "100000")
-    _wait_for(out / "metrics.csv")  # the header: the jobs are submitted
+    _wait_for(out / "config.json")  # written as the jobs are submitted
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 130
     assert "Traceback" not in proc.stderr.read()
@@ -398,7 +421,7 @@ def test_killing_the_main_process_ends_its_workers(tmp_path):
     the run's agents; every process of the run is soon gone (each checks its parent every 0.5 s)."""
     out = tmp_path / "run"
     proc = _start(out, "--eval-every", "100", "--jobs", "2")
-    _wait_for(out / "metrics.csv", 2)
+    _wait_for_rows(out)
     workers = _descendants(proc.pid)
     proc.kill()
     proc.wait(timeout=10)
