@@ -423,12 +423,14 @@ def cartpole_step(env, states, action):
 
 
 def best_gc_return(env, delta, rng, goals=200, horizon=20, gamma=0.99, d_range=(1.0, 10.0)):
-    """Beside Fig. 1a: the best possible goal-conditioned return E[gamma^T] on the paper's
-    goals (Sec. 4.1: g = s_0 + d delta z from reset states, as `gc_evaluate` draws them) on CartPole,
-    which is deterministic: for each goal, an exhaustive search over all 2^horizon
-    open-loop action sequences for the first step T at which g can be reached (0 if
-    it cannot within `horizon` steps, so this is a lower bound of the best return)."""
-    total = 0.0
+    """Beside Fig. 1a: bounds on the best possible goal-conditioned return E[gamma^T] on the
+    paper's goals (Sec. 4.1: g = s_0 + d delta z from reset states, as `gc_evaluate` draws
+    them) on CartPole. CartPole is deterministic, so the best closed-loop return is the
+    best open-loop one: for each goal an exhaustive search over all 2^horizon action
+    sequences finds the first step T at which g can be reached. A goal not found counts
+    0 in the lower bound; in the upper bound gamma^(horizon+1), unless every sequence has
+    ended (the pole fell) first, which proves it unreachable. Returns (lower, upper)."""
+    lower = upper = 0.0
     for _ in range(goals):
         s0, _ = env.reset(seed=int(rng.integers(2**31)))
         g = sample_goal(np.asarray(s0, np.float32), delta, rng, d_range)
@@ -437,9 +439,11 @@ def best_gc_return(env, delta, rng, goals=200, horizon=20, gamma=0.99, d_range=(
             frontier, ended = (np.concatenate(z) for z in zip(*(cartpole_step(env, frontier, a)
                                                                   for a in (0, 1))))
             if np.any(reached(frontier.astype(np.float32), g, delta)):
-                total += gamma**t
+                lower, upper = lower + gamma**t, upper + gamma**t
                 break
             frontier = frontier[~ended]
             if len(frontier) == 0:
                 break
-    return total / goals
+        else:
+            upper += gamma ** (horizon + 1)
+    return lower / goals, upper / goals

@@ -49,6 +49,9 @@ class AgentConfig:
     # Beyond the paper: train on the pairs the planner asks about (README, "Beyond the paper").
     random_goals: float = 0.0           # share of minibatch goals drawn uniformly from the buffer
     critics: int = 1                    # independent (Q, R) pairs with their targets (SoRB: 3)
+    # Beyond the paper, off by default (tests/test_learner.py; not confirmed on CartPole):
+    clip_target: bool = False           # y_Q clipped to V_g's range [0, 1], as HER clips its targets
+    act_on_target: bool = False         # pi_g and V_g read from Q' wherever the agent acts or plans
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else."""
@@ -217,16 +220,22 @@ class Agent:
         self.grad = grad  # the gradients of Q and R, written by their backward passes
         self.opt = Adam([self.params], lr=cfg.lr)
 
+    def acting(self):
+        """The Q networks that pi_g and V_g read: the online ones, or with cfg.act_on_target
+        the targets Q', whose Polyak average moves less between updates than the margin
+        gamma^d (1 - gamma) between a far goal's best action and the next."""
+        return [net.target if self.cfg.act_on_target else net.online for net in self.Qs]
+
     def q_values(self, s, g):
         """Q(s, ., g) for a batch (or one) of states and goals (the members' mean)."""
         s, g = np.broadcast_arrays(*np.atleast_2d(s, g))
         x = np.concatenate([s, g], axis=-1)
-        return ensemble_mean([net.online(x) for net in self.Qs])
+        return ensemble_mean([q(x) for q in self.acting()])
 
     def policy_values(self, x):
         """For rows x = concat(s, g): pi_g(s) = argmax_a Q(s, a, g) (the members' mean) and
         V_g(s) = Q(s, pi_g(s), g), with an ensemble the members' lowest."""
-        qs = [net.online(x) for net in self.Qs]
+        qs = [q(x) for q in self.acting()]
         a = np.argmax(ensemble_mean(qs), axis=1)
         return a, lowest(at(q, a) for q in qs)
 
@@ -246,6 +255,7 @@ class Agent:
         d = 1[terminated or r_g = 1]: a goal episode ends where g is reached.
         The DQN baseline: g = 0, r in place of r_g, d = terminated, no R.
         An ensemble: a' and pi_g(s) from the members' mean Q, each member's y its own.
+        cfg.clip_target (beyond the paper): y_Q clipped to [0, 1], where V_g lies.
         """
         cfg, s, a, r, s2 = self.cfg, batch["s"], batch["a"], batch["r"], batch["s2"]
         B = len(a)
@@ -264,6 +274,8 @@ class Agent:
         pi = np.argmax(ensemble_mean(Q.online), axis=-1)  # pi_g(s) and pi_g(s'), 2B rows
         a2 = pi[B:] if cfg.clipped else np.argmax(ensemble_mean(Q.target_s2), axis=-1)  # a'
         y_Q = r_g + discount * at(clip(Q.s2, Q.target_s2), a2)
+        if self.goal_conditioned and cfg.clip_target:  # V_g(s) = E[gamma^T] lies in [0, 1]
+            y_Q = np.clip(y_Q, 0.0, 1.0)
         losses = {"loss_q": Q.loss_grad(a, y_Q)}
         if self.goal_conditioned:
             R = Outputs(self.Rs, x)

@@ -187,12 +187,14 @@ def train_method(method, s, seed, delta, out):
 
 
 def oracle(method, s, env, delta, seed, cfg):
-    """CartPole's best possible gc return on the paper's goals (`exact.best_gc_return`), a
-    property of the task, as {"gc_return_best": value} for `planner`; else {}."""
+    """CartPole's best possible gc return on the paper's goals, a property of the task:
+    its bounds from `exact.best_gc_return` as {"gc_return_best": lower,
+    "gc_return_best_upper": upper} for `planner`; else {}."""
     if method != "planner" or s.env != "cartpole" or not s.oracle_goals:
         return {}
-    return {"gc_return_best": best_gc_return(env, delta, np.random.default_rng([seed, 4]),
-                                             s.oracle_goals, gamma=cfg.gamma, d_range=cfg.goal_d)}
+    lower, upper = best_gc_return(env, delta, np.random.default_rng([seed, 4]), s.oracle_goals,
+                                  gamma=cfg.gamma, d_range=cfg.goal_d)
+    return {"gc_return_best": lower, "gc_return_best_upper": upper}
 
 
 def record(results, out, seed, method, step):
@@ -456,7 +458,7 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
      [("planner", "gc_return", "UVFA with TD3 correction"),
       ("planner_noclip", "gc_return", "UVFA without"),
       ("planner_paper", "gc_return", "UVFA, the paper's setting"),
-      ("planner", "gc_return_best", "best possible (exhaustive search, 20 steps)")]),
+      ("planner", "gc_return_best", "best possible, lower bound (exhaustive search, 20 steps)")]),
     ("external_return.png", "Waypoint-based planning (Fig. 1c/1d)",
      "undiscounted external return",
      [("dqn", "external_return", LABELS["dqn"]),

@@ -113,8 +113,9 @@ def test_sample_goal_shared_uniform_step_size():
 B, STATE_DIM, N_ACTIONS = 8, 2, 3
 
 
-def make_agent(clipped, seed, goal_conditioned=True, lr=1e-3, tau=0.1, gamma=0.9):
-    cfg = AgentConfig(hidden=(5,), gamma=gamma, lr=lr, tau=tau, batch_size=B, clipped=clipped)
+def make_agent(clipped, seed, goal_conditioned=True, lr=1e-3, tau=0.1, gamma=0.9, **options):
+    cfg = AgentConfig(hidden=(5,), gamma=gamma, lr=lr, tau=tau, batch_size=B, clipped=clipped,
+                      **options)
     rng = np.random.default_rng(seed)
     agent = Agent(STATE_DIM, N_ACTIONS, cfg, rng, goal_conditioned=goal_conditioned)
     # Targets that differ from the online networks, so that min(Q, Q') and argmax over Q vs
@@ -242,6 +243,42 @@ def test_update_losses_random_batches(seed, clipped, terminated, r_g, actions):
     losses = agent.update(batch)
     np.testing.assert_allclose(losses["loss_q"], exp["loss_q"], rtol=1e-5, atol=1e-8)
     np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5, atol=1e-8)
+
+
+# ---- beyond the paper: the learner's two options (tests/test_learner.py) ---------------------
+
+@settings(deadline=None, max_examples=30)
+@given(seed=st.integers(0, 2**32 - 1), clipped=st.booleans(), shift=st.floats(-3, 3))
+def test_clip_target_clips_y_q_to_the_range_of_v_g(seed, clipped, shift):
+    """With clip_target, L_Q is the loss against y_Q clipped to [0, 1]; L_R is untouched.
+    The networks' last bias is shifted so that the bootstraps leave [0, 1]."""
+    agent = make_agent(clipped, seed % 1000, clip_target=True)
+    for net in (agent.Q.online, agent.Q.target):
+        net.params[-1][...] += np.float32(shift)
+    batch = make_batch(agent, seed)
+    exp = hand_targets(agent, batch, clipped)
+    Qs = q64(agent.Q.online, exp["x"])[np.arange(B), batch["a"]]
+    loss_q = np.mean((Qs - np.clip(exp["y_q"], 0, 1)) ** 2)
+    losses = agent.update(batch)
+    np.testing.assert_allclose(losses["loss_q"], loss_q, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5, atol=1e-8)
+
+
+def test_act_on_target_reads_pi_g_and_v_g_from_the_target_networks():
+    """With act_on_target, pi_g(s) = argmax_a Q'(s, a, g) and V_g(s) = Q'(s, pi_g(s), g) in
+    act, q_values and policy_values (and so in goal episodes, gc_evaluate and the planner);
+    without, the online Q. The targets differ from Q here, so the two are told apart."""
+    x = np.random.default_rng(5).normal(size=(64, 2 * STATE_DIM)).astype(np.float32)
+    for option in (False, True):
+        agent = make_agent(True, 3, act_on_target=option)
+        Q = (agent.Q.target if option else agent.Q.online)(x)
+        a, V = agent.policy_values(x)
+        np.testing.assert_array_equal(a, np.argmax(Q, axis=1))
+        np.testing.assert_array_equal(V, Q[np.arange(len(x)), a])
+        np.testing.assert_array_equal(agent.q_values(x[:, :STATE_DIM], x[:, STATE_DIM:]), Q)
+        assert [agent.act(s[:STATE_DIM], s[STATE_DIM:]) for s in x] == list(np.argmax(Q, axis=1))
+    other = np.argmax(agent.Q.online(x), axis=1)
+    assert (other != a).any()
 
 
 # ---- beyond the paper: an ensemble of critics (SoRB) ------------------------------------------

@@ -428,8 +428,9 @@ def test_plan_value_follows_the_selection(grid, delta, waypoints):
 
 def test_cartpole_step_is_gymnasiums_and_the_search_finds_the_best_open_loop_return():
     """The vectorized dynamics equal gymnasium's CartPole-v1 step; and on short horizons
-    best_gc_return equals the best gamma^T over every action sequence played in the real
-    environment (a brute force through env.step)."""
+    best_gc_return's lower bound equals the best gamma^T over every action sequence
+    played in the real environment (a brute force through env.step), and its upper bound
+    holds the best of sequences two steps longer."""
     import itertools
     from gcplan import reached, sample_goal
     env = gym.make("CartPole-v1")
@@ -447,23 +448,26 @@ def test_cartpole_step_is_gymnasiums_and_the_search_finds_the_best_open_loop_ret
     horizon, gamma = 6, 0.99
     found = 0
     for goal_seed in range(8):
-        best = exact.best_gc_return(env, delta, np.random.default_rng(goal_seed), goals=1,
-                                  horizon=horizon, gamma=gamma, d_range=(0.5, 3.0))
+        best, upper = exact.best_gc_return(env, delta, np.random.default_rng(goal_seed), goals=1,
+                                           horizon=horizon, gamma=gamma, d_range=(0.5, 3.0))
         g_rng = np.random.default_rng(goal_seed)
         s0, _ = env.reset(seed=int(g_rng.integers(2**31)))
         g = sample_goal(np.asarray(s0, np.float32), delta, g_rng, (0.5, 3.0))
         start = env.unwrapped.state.copy()
-        brute = 0.0
-        for actions in itertools.product((0, 1), repeat=horizon):
+        brute = {horizon: 0.0, horizon + 2: 0.0}
+        for actions in itertools.product((0, 1), repeat=horizon + 2):
             env.reset(seed=0)
             env.unwrapped.state = start.copy()
             for t, a in enumerate(actions, 1):
                 obs, _, terminated, _, _ = env.step(a)
                 if reached(obs, g, delta):
-                    brute = max(brute, gamma**t)
+                    for h in brute:
+                        brute[h] = max(brute[h], gamma**t if t <= h else 0.0)
                     break
                 if terminated:
                     break
-        assert best == pytest.approx(brute, rel=1e-12)
-        found += brute > 0
+        assert best == pytest.approx(brute[horizon], rel=1e-12)
+        assert best <= brute[horizon + 2] <= upper + 1e-12
+        assert upper in (best, gamma ** (horizon + 1))  # found, or not found nor proven unreachable
+        found += brute[horizon] > 0
     assert 0 < found < 8  # some goals reachable within the horizon, some not

@@ -29,6 +29,10 @@ mass neither bound holds after 20k steps (greedy pi_g on the online Q is trapped
 `stay`, whose margin below the best action, gamma^d (1 - gamma), is smaller than Q's
 jitter between updates), and on an 11 x 11 grid Q diverges, V_g leaving its range [0, 1].
 Should the learner be fixed, they pass and, being strict, fail until the mark is removed.
+Two options beyond the paper, off by default (`AgentConfig.clip_target`, y_Q clipped to
+[0, 1] as HER clips its targets; `act_on_target`, pi_g and V_g read from the targets Q'),
+together meet both bounds on the 11 x 11 grid (the last test); on the point mass they
+reach 0.87 of the optimum (seed 0) with a V error of 0.021, still short of both bounds.
 
 The learner tests are marked `learner` and left out of the suite (`pytest -m learner`
 runs them, about 30 s of CPU): training goes another way on another BLAS kernel, and
@@ -402,3 +406,18 @@ def test_learner_values_stay_in_their_range_on_a_larger_grid(monkeypatch):
     V = agent.policy_values(np.concatenate([S, G], 1))[1]
     assert grid_values(grid, S, G).max() <= GAMMA  # V* itself: gamma^{d*} with d* >= 1
     assert V.mean() <= GAMMA, (V.mean(), V.max())
+
+
+@pytest.mark.learner
+def test_learner_with_both_options_reaches_larger_grid_goals_optimally(monkeypatch):
+    """The learner's two options beyond the paper (AgentConfig.clip_target: y_Q clipped to
+    [0, 1]; act_on_target: pi_g and V_g read from Q') on the 11 x 11 grid where the default
+    diverges, after 20k steps: both of the bounds of the 7 x 7 test. (Seeds 0-3 chose the
+    options; measured: V error 0.0074, share 1.00.)"""
+    grid = GridWorld(n=11, time_limit=30)
+    monkeypatch.setattr(gcplan, "sample_goal", cell_goal(grid.half))
+    cfg = AgentConfig(hidden=HIDDEN, clip_target=True, act_on_target=True)
+    agent = train(grid, GRID_DELTA, 20_000, seed=0, cfg=cfg)
+    got = learner_against_optimum(grid, agent, GRID_DELTA, grid_values, 1000)
+    assert got["v_error"] <= V_ERROR, got
+    assert got["share"] >= RETURN_SHARE, got
