@@ -38,7 +38,7 @@ import tracemalloc
 import traceback
 import warnings
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass, fields, replace
 from importlib.metadata import version
 from importlib.util import find_spec
@@ -1165,10 +1165,10 @@ def _run_jobs(tasks, out, pool, stopped):
         now = {path: os.path.getsize(path) for path in glob.glob(job_csv(out, "*", "*"))}
         if now != sizes:
             sizes.update(now)
-            for rows in merge_rows(out).values():
+            for path, rows in merge_rows(out).items():
                 for step, evaluation in itertools.groupby(rows, key=lambda r: r["step"]):
-                    if (rows[0]["seed"], rows[0]["method"], step) not in shown:
-                        shown.add((rows[0]["seed"], rows[0]["method"], step))
+                    if (path, step) not in shown:
+                        shown.add((path, step))
                         print(progress_line(list(evaluation), (time.time() - t0) / 60), flush=True)
     try:
         while pending and not stopped:  # the timeout: a signal is acted on within 0.5 s
@@ -1191,7 +1191,8 @@ def _run_jobs(tasks, out, pool, stopped):
                     future.cancel()
         merge_rows(out)
     if local or not pending:  # jobs still running on a cluster must see the stop file
-        _remove(_stop_file(out))
+        with suppress(FileNotFoundError):
+            os.remove(_stop_file(out))
     return failed
 
 
@@ -1289,13 +1290,6 @@ def _stop_file(out):
 def stop_requested(out):
     """Whether the run in the folder `out` was interrupted (`_run_jobs`)."""
     return os.path.exists(_stop_file(out))
-
-
-def _remove(path):
-    try:
-        os.remove(path)
-    except FileNotFoundError:
-        pass
 
 
 def progress_line(rows, minutes):
