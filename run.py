@@ -87,6 +87,8 @@ class Experiment:
     random_goals: float = 0.0    # share of `planner`'s minibatch goals drawn from the buffer
     spread: int = 0              # `planner`'s W by farthest-point sampling from this many states
     critics: int = 1             # `planner`'s ensemble of independent (Q, R) pairs (SoRB: 3)
+    clip_target: bool = False    # `planner`'s y_Q clipped to [0, 1] (AgentConfig.clip_target)
+    act_on_target: bool = False  # `planner`'s pi_g and V_g read from Q' (AgentConfig.act_on_target)
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
     exact: bool = False          # MountainCar: the planner's decomposition against exact values
 
@@ -115,7 +117,7 @@ BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
 
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper).
 PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0, critics=1,
-             planner="paper")
+             clip_target=False, act_on_target=False, planner="paper")
 
 
 PRESETS = {
@@ -290,7 +292,7 @@ def plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta, prepl
 def beyond_paper(s):
     """Whether `planner` trains or plans differently from the paper in the experiment s."""
     return (s.goals != "local" or s.chain or s.her_window != 10 or s.random_goals > 0
-            or s.spread > 0 or s.critics > 1)
+            or s.spread > 0 or s.critics > 1 or s.clip_target or s.act_on_target)
 
 
 def methods_of(s):
@@ -308,7 +310,9 @@ def make_config(s, method):
         return AgentConfig(hidden=tuple(s.hidden))
     return AgentConfig(hidden=tuple(s.hidden), clipped=method != "planner_noclip", goals=s.goals,
                        chain=s.chain, her_window=s.her_window or None,
-                       random_goals=s.random_goals, critics=1 if method == "dqn" else s.critics)
+                       random_goals=s.random_goals, critics=1 if method == "dqn" else s.critics,
+                       clip_target=s.clip_target and method != "dqn",
+                       act_on_target=s.act_on_target and method != "dqn")
 
 
 def plan_config(s, method):
@@ -707,6 +711,10 @@ def parse_settings(argv):
                    "from this many buffer states (0: uniform, the paper)")
     p.add_argument("--critics", type=int, help="`planner`'s ensemble size: independent (Q, R) "
                    "pairs, read by their lowest value (the paper: 1)")
+    p.add_argument("--clip-target", action="store_true", default=None,
+                   help="`planner`'s y_Q clipped to V_g's range [0, 1] (beyond the paper)")
+    p.add_argument("--act-on-target", action="store_true", default=None,
+                   help="`planner`'s pi_g and V_g read from the target networks Q' (beyond the paper)")
     p.add_argument("--exact", action="store_true", default=None,
                    help="MountainCar: at every evaluation, the planner's decomposition against "
                         "exact distances (exact.py; about a minute per evaluation)")

@@ -196,6 +196,17 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
     assert [run.make_config(s, m).critics for m in ("planner", "planner_paper", "dqn")] == [3, 1, 1]
 
 
+@pytest.mark.parametrize("flag, field", [("--clip-target", "clip_target"),
+                                         ("--act-on-target", "act_on_target")])
+def test_learner_options_reach_planner_alone(tmp_path, flag, field):
+    """--clip-target and --act-on-target: beyond the paper, so the paper's setting is trained
+    beside; only `planner`'s AgentConfig has them, the paper's and DQN's keep the default."""
+    s, _, _ = run.parse_settings(["cartpole", flag, "--out", str(tmp_path / "run")])
+    assert getattr(s, field) and run.beyond_paper(s) and "planner_paper" in run.methods_of(s)
+    assert [getattr(run.make_config(s, m), field) for m in ("planner", "planner_paper", "dqn")] \
+        == [True, False, False]
+
+
 @pytest.mark.parametrize("args, message", [
     (["pendulum"], "unknown environment 'pendulum'; choose from cartpole, mountaincar or a "
                    "registered gymnasium id with a Box observation and Discrete actions (e.g. "
