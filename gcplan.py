@@ -454,7 +454,7 @@ def distance_calibration(agent, buffer, rng, pairs_per_k=128, far=40, short=20):
       calib_d_k<k>       the median d of the pairs k steps apart (where there are any).
     k along a trajectory bounds the shortest distance from above, so a "false short"
     pair may have a real shortcut; on the planner's pairs it is the error that matters,
-    an edge trusted that pi_g cannot take."""
+    a usable pair that pi_g cannot take."""
     pairs = trajectory_pairs(buffer, CALIBRATION_K, pairs_per_k, rng)
     pairs = {k: ij for k, ij in pairs.items() if len(ij)}
     if not pairs:

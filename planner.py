@@ -99,7 +99,7 @@ def solve(R, V, R_target=None, V_target=None, usable=None, solver="iterate", pes
     return (v, info) if return_info else v
 
 
-def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_budget=4 * 2**30):
+def pair_values(agent, S, G, targets=True, chunk_pairs=4096, cutoff=None, memory_budget=4 * 2**30):
     """Pre-plan of Algorithm 2 for all pairs (s_i, g_j), as (len(S), len(G)) float32 arrays:
 
     a[i, j] = argmax_a Q(s_i, a, g_j),  V = Q(s_i, a, g_j),  R = R(s_i, a, g_j),
@@ -108,15 +108,15 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
     (it keeps Eq. 3 a contraction). An ensemble (AgentConfig.critics) reads as one
     pessimistic network: a from the members' mean Q, each of V, R, V', R' their lowest.
 
-    With the cut-off `trust` = gamma^k_max, R, V' and R' run only on the pairs the planner
-    can read, "usable" = `usable_pairs`(V >= trust) (returned), and are NaN elsewhere; there
+    With the cut-off `cutoff` = gamma^k_max, R, V' and R' run only on the pairs the planner
+    can read, "usable" = `usable_pairs`(V >= cutoff) (returned), and are NaN elsewhere; there
     a and V are bit for bit, R, V', R' within float32 rounding (`_forward_rows`), those
-    without `trust`. Pairs run in chunks of about `chunk_pairs`; results above
+    without `cutoff`. Pairs run in chunks of about `chunk_pairs`; results above
     `memory_budget` bytes (about 24 len(S) len(G)) are refused with a ValueError.
     """
     S, G = np.asarray(S, np.float32), np.asarray(G, np.float32)
     n, m = len(S), len(G)
-    need = n * m * (4 * (4 if targets else 2) + 8 + (trust is not None))
+    need = n * m * (4 * (4 if targets else 2) + 8 + (cutoff is not None))
     if need > memory_budget:
         raise ValueError(f"the pair values of {n} x {m} pairs need about {need / 2**30:.1f} GiB, "
                          f"above the memory budget of {memory_budget / 2**30:.1f} GiB: use fewer "
@@ -128,7 +128,7 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
                       R_target=[net.target for net in agent.Rs])
     out = {name: np.empty((n, m), np.float32) for name in ("V", *others)}
     out["a"] = np.empty((n, m), np.int64)
-    if trust is not None:
+    if cutoff is not None:
         out["usable"] = np.empty((n, m), bool)
     rows_per_chunk = max(1, chunk_pairs // m)
     for lo in range(0, n, rows_per_chunk):
@@ -139,8 +139,8 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, trust=None, memory_
         out["a"][lo:hi] = a.reshape(hi - lo, m)
         out["V"][lo:hi] = np.clip(V, 0.0, gamma).reshape(hi - lo, m)
         usable = None
-        if trust is not None:
-            out["usable"][lo:hi] = usable_pairs(out["V"][lo:hi] >= trust)
+        if cutoff is not None:
+            out["usable"][lo:hi] = usable_pairs(out["V"][lo:hi] >= cutoff)
             usable = out["usable"][lo:hi].ravel()
         outputs = _forward_rows([net for members in others.values() for net in members], x, usable)
         for name, members in others.items():  # each name's members, in the order given
@@ -180,7 +180,7 @@ class PlanConfig:
             raise ValueError("commit needs deadline_factor, the multiple m of the predicted "
                              "steps that a waypoint is followed for")
 
-    def trust(self, gamma):
+    def cutoff(self, gamma):
         """The cut-off gamma^k_max on V_{s'}(s) of a usable pair (None without k_max:
         every pair is usable, as in the paper)."""
         return None if self.max_segment is None else gamma ** self.max_segment
@@ -233,7 +233,7 @@ class Planner:
                              "not the standard-RL baseline")
         self.reward_range = reward_range if plan.bounds else None
         self.W = self._states("waypoints", waypoints)
-        self.trust = plan.trust(self.gamma)
+        self.cutoff = plan.cutoff(self.gamma)
         if preplanned is None:
             pv = self.pairs(self.W, self.targets)
         else:
@@ -242,7 +242,7 @@ class Planner:
                 reads = self.usable(pv)
                 if np.any((True if reads is None else reads) & ~pv["usable"]):
                     raise ValueError("the pre-plan holds R, V' and R' only on the pairs of "
-                                     "another cut-off (pair_values' trust): this planner "
+                                     "another cut-off (pair_values' cutoff): this planner "
                                      "would read pairs it lacks")
         self._solve(pv)
         self.start_episode()
@@ -261,8 +261,8 @@ class Planner:
         """Steps 1-2 (5 for a state): pair_values of the states S against W, R projected
         onto its bounds; with a cut-off, R, V' and R' only on the usable pairs (unless
         `all_pairs`)."""
-        trust = None if self.all_pairs else self.trust
-        return self._project(pair_values(self.agent, S, self.W, targets, self.chunk_pairs, trust))
+        cutoff = None if self.all_pairs else self.cutoff
+        return self._project(pair_values(self.agent, S, self.W, targets, self.chunk_pairs, cutoff))
 
     def _project(self, pv):
         """With `bounds`, R (and R') clipped in place to the bounds that V (V') implies."""
@@ -277,9 +277,9 @@ class Planner:
         """Step 3: the usable pairs of the pair values pv (None: every pair), V >= gamma^k_max,
         a row with none keeping all (`usable_pairs`); with `k_nearest`, of those only the k
         of largest V in each row, ties kept (SGM: the graph stays sparse where states crowd)."""
-        if self.trust is None:
+        if self.cutoff is None:
             return None
-        usable = usable_pairs(pv["V"] >= self.trust)
+        usable = usable_pairs(pv["V"] >= self.cutoff)
         k = self.plan.k_nearest
         if k is None or k >= usable.shape[1]:
             return usable
@@ -375,7 +375,7 @@ class CleanupPlanner(Planner):
         """The usable pairs without the removed edges: for the pre-plan (W x W) those of
         each row's waypoint, for a state (1 x W) those of its nearest waypoint (for N = 1
         the same); a row whose usable pairs were all removed keeps them: it needs a next
-        waypoint, and the other pairs' values were never computed (`pair_values`' trust)."""
+        waypoint, and the other pairs' values were never computed (`pair_values`' cutoff)."""
         usable = super().usable(pv)
         if not self.cleanups:
             return usable

@@ -5,18 +5,12 @@
     python run.py mountaincar --bias       # with the maximisation-bias study of Sec. 4.3
     python run.py cartpole --ablation      # every planner variant on the same agents
     python run.py cartpole --quick         # a tiny run of the same code path
-    python run.py Acrobot-v1 --seeds 5-9   # another gymnasium id, seeds 5 to 9
 
-Every seed trains the goal-conditioned agent of Algorithm 1 as method `planner`,
-evaluated by waypoint planning (Algorithm 2) with the variant --planner; the
-standard-RL baseline of Sec. 4.2 as `dqn`; with --bias also the agent without the
-TD3-style correction (Eq. 5 and Eq. 3 instead of Eq. 6 and Eq. 7) as `planner_noclip`.
-Where `planner` trains beyond the paper (CartPole's default: BEYOND), the paper's exact
-setting is trained beside it as `planner_paper`; otherwise the paper's planner plans on
-`planner`'s agent as `planner:paper` (with --ablation every variant of PLANNERS does,
-as `planner:<name>`).
-One method of one seed is one call `run_method(spec) -> rows`: a job, run on local
-processes (--jobs) or on a Dask cluster (--scheduler ADDRESS, `pip install distributed`).
+Per seed, method `planner` trains the agent of Algorithm 1 and plans with Algorithm 2
+(--planner); `dqn` is the baseline of Sec. 4.2; --bias adds `planner_noclip` (Eq. 5 and
+Eq. 3 instead of Eq. 6 and Eq. 7). Where `planner` trains beyond the paper (BEYOND), the
+paper's setting is trained beside it as `planner_paper`. One (seed, method) is one job,
+`run_method(spec) -> rows`, on local processes or a Dask cluster (--scheduler).
 """
 import argparse
 import ctypes
@@ -54,16 +48,13 @@ from mlp import atomic_write
 from planner import PlanConfig, make_planner, pair_values, plan_episode
 from replay import ReplayBuffer, farthest_points
 
+
 class _Envs(dict):
     def __missing__(self, name):  # any other gymnasium id runs under its own name
         return name
 
 
 ENVS = _Envs(cartpole="CartPole-v1", mountaincar="MountainCar-v0")
-
-
-METRICS = ("gc_return", "external_return", "gc_value_true", "gc_value_est",
-           "ext_value_true", "ext_value_est", "calib_rank")
 
 
 @dataclass
@@ -93,44 +84,34 @@ class Experiment:
     exact: bool = False          # MountainCar: the planner's decomposition against exact values
 
     def __post_init__(self):
-        """Refuse settings that would silently mean something else (flags named as on the
-        command line)."""
+        """Refuse settings that would silently mean something else (named as the flags)."""
         for name in ("steps", "eval_every", "waypoints", "plan_episodes", "gc_episodes", "critics"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
-        if self.her_window < 0 or self.spread < 0 or not 0 <= self.random_goals <= 1:
-            raise ValueError("--her-window and --spread must not be negative, "
+        if min(self.her_window, self.spread, self.jobs) < 0 or not 0 <= self.random_goals <= 1:
+            raise ValueError("--her-window, --spread and --jobs must not be negative, "
                              "--random-goals must lie in [0, 1]")
-        if self.jobs < 0:
-            raise ValueError(f"--jobs must not be negative, got {self.jobs}")
         if self.eval_every > self.steps:
             raise ValueError(f"--eval-every ({self.eval_every}) is larger than --steps ({self.steps})")
         if self.exact and ENVS[self.env] != "MountainCar-v0":
             raise ValueError(f"--exact needs MountainCar (its exact references), not {ENVS[self.env]}")
 
-
-# What `planner` trains with beyond the paper: the configuration measured best on CartPole
-# (RESULTS.md): half of the goals frontier goals, goal chaining, and a quarter of the
-# minibatch goals drawn uniformly from the buffer (HER's window stays the paper's K = 10).
+# `planner` beyond the paper, measured best on CartPole (RESULTS.md): half of the goals
+# frontier goals, goal chaining, a quarter of the minibatch goals drawn from the buffer.
 BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
-
 
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper).
 PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0, critics=1,
              clip_target=False, act_on_target=False, planner="paper")
 
-
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
-    # MountainCar: frontier goals and chaining without buffer goals, the setting of its
-    # decomposition (RESULTS.md), for the 200k steps of the paper's Fig. 1d
+    # frontier goals and chaining, the setting of the decomposition (RESULTS.md), Fig. 1d's 200k
     "mountaincar": dict(steps=200_000, eval_every=25_000, seeds=5, goals="frontier", chain=True),
 }
 
-
 QUICK = dict(steps=600, eval_every=300, seeds=2, waypoints=40, plan_episodes=2,
              gc_episodes=10, hidden=(32, 32), oracle_goals=0)
-
 
 PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
     "paper": PlanConfig(),                                 # Eq. 7, iterated, as in the paper
@@ -152,49 +133,48 @@ PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
 
 # ---- Algorithm 1's loop and the evaluation of Sec. 4 ---------------------------------
 
-def train_method(method, s, seed, delta, out):
-    """Algorithm 1's loop for one method: s.steps environment steps (one update each),
-    with the evaluation of Sec. 4 every s.eval_every; returns the metric rows, which each
+def train_method(method, exp, seed, delta, out):
+    """Algorithm 1's loop for one method: exp.steps environment steps (one update each),
+    with the evaluation of Sec. 4 every exp.eval_every; returns the metric rows, which each
     evaluation also appends to the job's CSV (`job_csv`) in the run folder `out`."""
-
-    env, eval_env = gym.make(ENVS[s.env]), gym.make(ENVS[s.env])
-    cfg = make_config(s, method)
+    env, eval_env = gym.make(ENVS[exp.env]), gym.make(ENVS[exp.env])
+    cfg = make_config(exp, method)
     # Both goal-conditioned variants start from the same networks and random stream.
     rng = np.random.default_rng([seed, 2 if method == "dqn" else 1])
     state_dim = env.observation_space.shape[0]
     agent = Agent(state_dim, env.action_space.n, cfg, rng, goal_conditioned=method != "dqn")
-    buffer = ReplayBuffer(min(cfg.buffer_size, s.steps), state_dim)
-    best = oracle(method, s, eval_env, delta, seed, cfg)
-    rows, step, next_eval, start = [], 0, s.eval_every, None
-    while step < s.steps and not stop_requested(out):
-        budget = min(next_eval, s.steps) - step
+    buffer = ReplayBuffer(min(cfg.buffer_size, exp.steps), state_dim)
+    best = oracle(method, exp, eval_env, delta, seed, cfg)
+    rows, step, next_eval, start = [], 0, exp.eval_every, None
+    while step < exp.steps and not stop_requested(out):
+        budget = min(next_eval, exp.steps) - step
         if method == "dqn":
             n, _ = dqn_episode(env, agent, buffer, rng, max_steps=budget)
         else:  # start: where a goal chain goes on (cfg.chain), None for a reset
             n, _, start = goal_episode(env, agent, buffer, delta, rng, max_steps=budget,
                                        start=start)
         step += n
-        if step >= next_eval or step == s.steps:
+        if step >= next_eval or step == exp.steps:
             # Common random numbers: planner and planner_noclip see the same goals,
             # waypoints are drawn alike, and plan episodes start from the same states.
-            results, waypoints = evaluate(method, agent, buffer, eval_env, delta, s,
+            results, waypoints = evaluate(method, agent, buffer, eval_env, delta, exp,
                                           np.random.default_rng([seed, 3, step]))
             results[method].update(best)
             rows += record(results, out, seed, method, step)
             if waypoints is not None:  # the agent, to plan again (`python run.py replan`)
                 agent.save(os.path.join(out, f"seed{seed}_{method}.npz"), waypoints=waypoints,
                            delta=delta, reward_range=buffer.reward_range())
-            next_eval += s.eval_every
+            next_eval += exp.eval_every
     return rows
 
 
-def oracle(method, s, env, delta, seed, cfg):
+def oracle(method, exp, env, delta, seed, cfg):
     """CartPole's best possible gc return on the paper's goals, a property of the task:
     its bounds from `exact.best_gc_return` as {"gc_return_best": lower,
     "gc_return_best_upper": upper} for `planner`; else {}."""
-    if method != "planner" or s.env != "cartpole" or not s.oracle_goals:
+    if method != "planner" or exp.env != "cartpole" or not exp.oracle_goals:
         return {}
-    lower, upper = best_gc_return(env, delta, np.random.default_rng([seed, 4]), s.oracle_goals,
+    lower, upper = best_gc_return(env, delta, np.random.default_rng([seed, 4]), exp.oracle_goals,
                                   gamma=cfg.gamma, d_range=cfg.goal_d)
     return {"gc_return_best": lower, "gc_return_best_upper": upper}
 
@@ -207,7 +187,7 @@ def record(results, out, seed, method, step):
     return rows
 
 
-def evaluate(method, agent, buffer, env, delta, s, rng):
+def evaluate(method, agent, buffer, env, delta, exp, rng):
     """The evaluation of Sec. 4: returns ({method: metrics}, waypoints or None); with
     --ablation also a `planner:<variant>` entry for every planner of PLANNERS."""
 
@@ -216,27 +196,27 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     # steps) transitions, every one of them unless buffer_size is set below the steps.
     terminations = float(buffer.terminated[:len(buffer)].sum())
     if method == "dqn":
-        return {method: {"external_return": dqn_evaluate(env, agent, rng, s.plan_episodes),
+        return {method: {"external_return": dqn_evaluate(env, agent, rng, exp.plan_episodes),
                          "train_terminations": terminations}}, None
-    gc_true, gc_est = gc_evaluate(env, agent, delta, rng, s.gc_episodes)
-    spread = 0 if method == "planner_paper" else s.spread
+    gc_true, gc_est = gc_evaluate(env, agent, delta, rng, exp.gc_episodes)
+    spread = 0 if method == "planner_paper" else exp.spread
     if spread:  # beyond the paper: W spread out over the visited states
-        pool = buffer.sample_states(max(spread, s.waypoints), rng)
-        waypoints = farthest_points(pool, s.waypoints, delta, rng)
+        pool = buffer.sample_states(max(spread, exp.waypoints), rng)
+        waypoints = farthest_points(pool, exp.waypoints, delta, rng)
     else:
-        waypoints = buffer.sample_states(s.waypoints, rng)
-    seeds = [int(x) for x in rng.integers(2**31, size=s.plan_episodes)]
-    variants = {method: plan_config(s, method)}
+        waypoints = buffer.sample_states(exp.waypoints, rng)
+    seeds = [int(x) for x in rng.integers(2**31, size=exp.plan_episodes)]
+    variants = {method: plan_config(exp, method)}
     if method == "planner":  # every variant with --ablation; else the paper's planner, unless
         # the run shows it already, on the paper's agents (planner_paper)
-        names = PLANNERS if s.ablation else ([] if beyond_paper(s) else ["paper"])
+        names = PLANNERS if exp.ablation else ([] if beyond_paper(exp) else ["paper"])
         variants.update({f"planner:{k}": PLANNERS[k] for k in names})
     # One pre-plan for all variants; if they share one cut-off k_max, R, V' and R' only on
-    # the pairs that can be selected (pair_values' trust), as each variant's own would be.
-    trusts = {plan.trust(agent.cfg.gamma) for plan in variants.values()}
+    # the pairs that can be selected (pair_values' cutoff), as each variant's own would be.
+    cutoffs = {plan.cutoff(agent.cfg.gamma) for plan in variants.values()}
     t = time.perf_counter()
     preplanned = pair_values(agent, waypoints, waypoints, targets=agent.cfg.clipped,
-                             trust=trusts.pop() if len(trusts) == 1 else None)
+                             cutoff=cutoffs.pop() if len(cutoffs) == 1 else None)
     preplan_s = time.perf_counter() - t
     results = {}
     for name, plan in variants.items():
@@ -250,7 +230,7 @@ def evaluate(method, agent, buffer, env, delta, s, rng):
     results[method].update(gc_return=gc_true, gc_value_true=gc_true, gc_value_est=gc_est,
                            train_terminations=terminations,
                            **distance_calibration(agent, buffer, np.random.default_rng(rng.integers(2**63))))
-    if s.exact:  # beyond the paper: which part of Algorithm 2 fails, against exact values
+    if exp.exact:  # beyond the paper: which part of Algorithm 2 fails, against exact values
         results[method].update(decomposition(agent, variants[method], waypoints, buffer.reward_range(),
                                              preplanned, env, seeds, delta,
                                              np.random.default_rng(rng.integers(2**63))))
@@ -289,59 +269,59 @@ def plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta, prepl
 
 # ---- what each method trains and plans with ------------------------------------------
 
-def beyond_paper(s):
-    """Whether `planner` trains or plans differently from the paper in the experiment s."""
-    return (s.goals != "local" or s.chain or s.her_window != 10 or s.random_goals > 0
-            or s.spread > 0 or s.critics > 1 or s.clip_target or s.act_on_target)
+def beyond_paper(exp):
+    """Whether `planner` trains or plans differently from the paper in the experiment exp."""
+    return (exp.goals != "local" or exp.chain or exp.her_window != 10 or exp.random_goals > 0
+            or exp.spread > 0 or exp.critics > 1 or exp.clip_target or exp.act_on_target)
 
 
-def methods_of(s):
-    """The methods trained in the experiment s (Sec. 4.2, and Sec. 4.3 with --bias); with
+def methods_of(exp):
+    """The methods trained in the experiment exp (Sec. 4.2, and Sec. 4.3 with --bias); with
     options beyond the paper also `planner_paper`, the paper's exact setting."""
-    beyond = beyond_paper(s)
-    return (["planner", "dqn"] + (["planner_noclip"] if s.bias else [])
+    beyond = beyond_paper(exp)
+    return (["planner", "dqn"] + (["planner_noclip"] if exp.bias else [])
             + (["planner_paper"] if beyond else []))
 
 
-def make_config(s, method):
-    """The AgentConfig of `method` in the experiment s: how it trains (Algorithm 1).
+def make_config(exp, method):
+    """The AgentConfig of `method` in the experiment exp: how it trains (Algorithm 1).
     `planner_paper` trains as in the paper (its goals and HER window), `dqn` its one Q."""
     if method == "planner_paper":
-        return AgentConfig(hidden=tuple(s.hidden))
-    return AgentConfig(hidden=tuple(s.hidden), clipped=method != "planner_noclip", goals=s.goals,
-                       chain=s.chain, her_window=s.her_window or None,
-                       random_goals=s.random_goals, critics=1 if method == "dqn" else s.critics,
-                       clip_target=s.clip_target and method != "dqn",
-                       act_on_target=s.act_on_target and method != "dqn")
+        return AgentConfig(hidden=tuple(exp.hidden))
+    return AgentConfig(hidden=tuple(exp.hidden), clipped=method != "planner_noclip",
+                       goals=exp.goals, chain=exp.chain, her_window=exp.her_window or None,
+                       random_goals=exp.random_goals, critics=1 if method == "dqn" else exp.critics,
+                       clip_target=exp.clip_target and method != "dqn",
+                       act_on_target=exp.act_on_target and method != "dqn")
 
 
-def plan_config(s, method):
-    """How `method`'s agent plans (Algorithm 2) in the experiment s: the variant
-    s.planner, the paper's planner for `planner_paper`; without target networks
+def plan_config(exp, method):
+    """How `method`'s agent plans (Algorithm 2) in the experiment exp: the variant
+    exp.planner, the paper's planner for `planner_paper`; without target networks
     (`planner_noclip`) the pessimistic backup has no second member and is left out."""
     if method == "planner_paper":
         return PLANNERS["paper"]
-    plan = PLANNERS[s.planner]
+    plan = PLANNERS[exp.planner]
     return replace(plan, pessimistic=False) if method == "planner_noclip" else plan
 
 
 # ---- the experiment: every (seed, method) as a job -----------------------------------
 
-def run_experiment(s, out, scheduler=None):
-    """Run every (seed, method) job on an executor (make_executor: at most s.jobs local
+def run_experiment(exp, out, scheduler=None):
+    """Run every (seed, method) job on an executor (make_executor: at most exp.jobs local
     processes, or the Dask cluster at `scheduler`; the goal-conditioned agents, which take
     longest, first); each job appends its rows to its CSV, merged into metrics.csv as they
     come. Figures and summary.md are
     drawn from whatever was measured, also after an interruption or failed jobs. Returns
     the exit code: 128 + the signal if interrupted, 1 if a job failed, else 0."""
-    methods = methods_of(s)
-    order = [(seed, m) for m in sorted(methods, key=lambda m: m == "dqn") for seed in s.seeds]
-    jobs = min(s.jobs or os.cpu_count() or 1, len(order))
+    methods = methods_of(exp)
+    order = [(seed, m) for m in sorted(methods, key=lambda m: m == "dqn") for seed in exp.seeds]
+    jobs = min(exp.jobs or os.cpu_count() or 1, len(order))
     # BLAS threads per job: the cores shared among the local jobs; 1 on a cluster, whose
     # worker runs several jobs at once. The job sets them itself (`run_job`).
     threads = 1 if scheduler else max(1, (os.cpu_count() or 1) // jobs)
-    tasks = [{"settings": asdict(s), "seed": seed, "method": m, "out": out, "blas_threads": threads}
-             for seed, m in order]
+    tasks = [{"settings": asdict(exp), "seed": seed, "method": m, "out": out,
+              "blas_threads": threads} for seed, m in order]
     stopped = []  # the signals received: the run ends as an interruption, keeping its rows
     signals = [signal.SIGINT, signal.SIGTERM] + (  # SIGINT also where a shell had it ignored
         [signal.SIGHUP] if signal.getsignal(signal.SIGHUP) != signal.SIG_IGN else [])  # nohup
@@ -349,18 +329,18 @@ def run_experiment(s, out, scheduler=None):
                 for sig in signals}
     try:
         with make_executor(jobs, scheduler, threads) as pool:
-            config = {"settings": asdict(s), "seeds": list(s.seeds), "scheduler": scheduler,
+            config = {"settings": asdict(exp), "seeds": list(exp.seeds), "scheduler": scheduler,
                       "jobs": None if scheduler else jobs,
                       "blas_threads": threads,
-                      "gcplan.AgentConfig": {m: asdict(make_config(s, m)) for m in methods},
-                      "planner.PlanConfig": {m: asdict(plan_config(s, m)) for m in methods
+                      "gcplan.AgentConfig": {m: asdict(make_config(exp, m)) for m in methods},
+                      "planner.PlanConfig": {m: asdict(plan_config(exp, m)) for m in methods
                                              if m != "dqn"},
                       "versions": _versions(), "command": sys.argv, "started": time.strftime("%c")}
             atomic_write(os.path.join(out, "config.json"), json.dumps(config, indent=2))
             t0 = time.time()
             failed = _run_jobs(tasks, out, pool, stopped)
         config.update(wall_seconds=round(time.time() - t0, 1), interrupted=bool(stopped))
-        return _write_results(s, out, config, failed, stopped)
+        return _write_results(exp, out, config, failed, stopped)
     finally:
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
@@ -370,10 +350,10 @@ def run_method(spec):
     """Train and evaluate one method for one seed, saving a goal-conditioned agent;
     returns the metric rows {seed, method, step, metric, value}. Deterministic in the
     seed: spec = {"settings": asdict(Experiment), "seed": int, "method": str, "out": folder}."""
-    s, seed = Experiment(**spec["settings"]), spec["seed"]
-    delta = goal_scale(gym.make(ENVS[s.env]), np.random.default_rng([seed, 0]),
+    exp, seed = Experiment(**spec["settings"]), spec["seed"]
+    delta = goal_scale(gym.make(ENVS[exp.env]), np.random.default_rng([seed, 0]),
                        AgentConfig().delta_steps)
-    return train_method(spec["method"], s, seed, delta, spec["out"])
+    return train_method(spec["method"], exp, seed, delta, spec["out"])
 
 
 def run_seed(spec):
@@ -383,7 +363,7 @@ def run_seed(spec):
             for row in run_method({**spec, "method": method})]
 
 
-def _write_results(s, out, config, failed, stopped):
+def _write_results(exp, out, config, failed, stopped):
     """config.json, errors.log, the figures and summary.md from metrics.csv; the exit code."""
     failures = [f"seed {seed} {method}: {error.strip().splitlines()[-1]}"
                 for seed, method, error in failed]
@@ -600,15 +580,16 @@ def write_report(out, config):
     table = read_metrics(os.path.join(out, "metrics.csv"))
     if not table:
         raise ValueError(f"{os.path.join(out, 'metrics.csv')}: nothing was measured")
-    s, failed = config["settings"], config.get("failed") or []
+    settings, failed = config["settings"], config.get("failed") or []
     seeds = len({seed for per_seed in table.values() for seed in per_seed})
     if "wall_seconds" not in config:  # config.json is completed only when a run ends
         status = "did not finish"
     else:
         status = (("interrupted, " if config.get("interrupted") else "")
                   + (f"{len(failed)} failed, " if failed else "") + f"{config['wall_seconds'] / 60:.1f} min")
-    figures = draw_figures(table, out, s["env"])
-    text = f"# {ENVS[s['env']]}: {seeds} seeds x {s['steps']} steps ({status})\n\n" + summarize(table)
+    figures = draw_figures(table, out, settings["env"])
+    text = (f"# {ENVS[settings['env']]}: {seeds} seeds x {settings['steps']} steps ({status})\n\n"
+            + summarize(table))
     if failed:
         text += "\nFailed jobs (tracebacks in errors.log):\n\n" + "".join(f"- {x}\n" for x in failed)
     atomic_write(os.path.join(out, "summary.md"), text)
@@ -650,8 +631,8 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] in (["replan"], ["bench"], ["report"]):
         return run_command(argv)
-    s, out, scheduler = parse_settings(argv)
-    return run_experiment(s, out, scheduler)
+    exp, out, scheduler = parse_settings(argv)
+    return run_experiment(exp, out, scheduler)
 
 
 def run_command(argv):
@@ -734,7 +715,7 @@ def parse_settings(argv):
     if a.eval_every is None:  # a preset's interval never exceeds the steps asked for
         settings["eval_every"] = min(settings["eval_every"], settings.get("steps", Experiment.steps))
     try:
-        s = Experiment(env=a.env, **settings)
+        exp = Experiment(env=a.env, **settings)
     except ValueError as e:
         raise SystemExit(_fail(str(e)))
     if a.scheduler is not None and find_spec("distributed") is None:
@@ -752,7 +733,7 @@ def parse_settings(argv):
         os.remove(probe)
     except OSError as e:
         raise SystemExit(_fail(f"output folder {out!r} is not writable: {e.strerror or e}"))
-    return s, out, a.scheduler
+    return exp, out, a.scheduler
 
 
 class _Parser(argparse.ArgumentParser):
@@ -1030,9 +1011,9 @@ def bench_planning(quick, agent_path):
     n = sizes_n[-2] if not quick else sizes_n[-1]  # N = 1000 (200 with --quick)
     W = states[:n]
     default = PLANNERS[Experiment.planner]
-    trust = default.trust(agent.cfg.gamma)
-    own = _timed(lambda: pair_values(agent, W, W, trust=trust), 1 if quick else 3)
-    usable = pair_values(agent, W, W, trust=trust)["usable"]
+    cutoff = default.cutoff(agent.cfg.gamma)
+    own = _timed(lambda: pair_values(agent, W, W, cutoff=cutoff), 1 if quick else 3)
+    usable = pair_values(agent, W, W, cutoff=cutoff)["usable"]
     out.update({f"preplan_default_s_N{n}": own[0], f"preplan_default_usable_N{n}": float(usable.mean())})
     pv = pair_values(agent, W, W)
     planners = {}

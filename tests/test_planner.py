@@ -753,7 +753,7 @@ def test_forward_rows_is_the_network_within_float32_rounding(data, critics, n):
 @pytest.mark.parametrize("critics", [1, 3])
 @pytest.mark.parametrize("chunk_pairs", [4096, 128, 7])
 def test_pair_values_with_trust_are_the_all_pairs_values_where_usable(chunk_pairs, critics):
-    """pair_values(trust=t) marks usable = usable_pairs(V >= t); there a, V (from Q, run on
+    """pair_values(cutoff=t) marks usable = usable_pairs(V >= t); there a, V (from Q, run on
     every pair in both: the same arrays) are bit for bit those of all pairs, and R, V', R'
     (run on the usable rows alone) agree within float32 rounding: the members' largest
     bound of tests/rounding.py at the pair's action (the min over members, the clip and
@@ -762,7 +762,7 @@ def test_pair_values_with_trust_are_the_all_pairs_values_where_usable(chunk_pair
     agent, W = spread_agent(critics=critics)
     full = planner.pair_values(agent, W, W, chunk_pairs=chunk_pairs)
     t = agent.cfg.gamma ** 20
-    part = planner.pair_values(agent, W, W, chunk_pairs=chunk_pairs, trust=t)
+    part = planner.pair_values(agent, W, W, chunk_pairs=chunk_pairs, cutoff=t)
     usable = planner.usable_pairs(full["V"] >= t)
     np.testing.assert_array_equal(part["usable"], usable)
     above = (full["V"] >= t).sum(axis=1)
@@ -928,7 +928,7 @@ def test_k_nearest_keeps_the_k_closest_usable_pairs_of_each_row(seed, k):
         p = planner.Planner(agent, W, (1.0, 1.0), replace(base, k_nearest=k))
         full = planner.Planner(agent, W, (1.0, 1.0), replace(base, k_nearest=len(W)))
         plain = planner.Planner(agent, W, (1.0, 1.0), base)
-    pv = planner.pair_values(agent, W, W, trust=agent.cfg.gamma ** 20)
+    pv = planner.pair_values(agent, W, W, cutoff=agent.cfg.gamma ** 20)
     usable, kept = pv["usable"], p.usable(pv)
     assert np.all(kept <= usable)
     for row_usable, row_kept, V in zip(usable, kept, pv["V"]):
@@ -992,7 +992,7 @@ def test_cleanup_removes_a_pursued_edge_at_its_deadline_and_resolves(seed, state
     assert [c for _, c in log[:deadline]] == [0] * deadline and log[deadline][1] == 1
     assert p.removed[nearest, first] and p.removed.sum() == p.cleanups
     assert np.all(p.removed[np.arange(len(W)) != nearest] == 0)  # only s's nearest loses edges
-    s_usable = planner.pair_values(agent, s[None], W, trust=agent.cfg.gamma ** 20)["usable"][0]
+    s_usable = planner.pair_values(agent, s[None], W, cutoff=agent.cfg.gamma ** 20)["usable"][0]
     if (s_usable & ~p.removed[nearest]).any():  # else s keeps its last edge
         assert log[deadline][0] != first
     with warnings.catch_warnings():

@@ -57,7 +57,8 @@ def test_quick_run_writes_metrics_config_figures_summary(quick_run):
         for step in steps:
             assert (seed, "dqn", step, "external_return") in seen
             for method in ("planner", "planner_noclip"):
-                for metric in run.METRICS:
+                for metric in ("gc_return", "external_return", "gc_value_true", "gc_value_est",
+                               "ext_value_true", "ext_value_est", "calib_rank"):
                     assert (seed, method, step, metric) in seen
     # Terminal states met in training: a count that never decreases and never exceeds the
     # steps taken; CartPole's pole falls within 600 steps of a near-random policy.
@@ -141,9 +142,9 @@ def test_the_shared_preplan_skips_the_pairs_no_variant_can_select(monkeypatch):
     monkeypatch.setattr(planner, "_forward_rows", same_shape_forward_rows)  # the logic alone
 
     def evaluate(s, agent, buffer, delta, all_pairs):
-        def recorded(*args, trust=None, **kw):
-            out = real(*args, trust=None if all_pairs else trust, **kw)
-            calls.append((trust, out.get("usable")))
+        def recorded(*args, cutoff=None, **kw):
+            out = real(*args, cutoff=None if all_pairs else cutoff, **kw)
+            calls.append((cutoff, out.get("usable")))
             return out
         monkeypatch.setattr(run, "pair_values", recorded)
         results, _ = run.evaluate("planner", agent, buffer, gym.make("CartPole-v1"), delta, s,
@@ -153,18 +154,18 @@ def test_the_shared_preplan_skips_the_pairs_no_variant_can_select(monkeypatch):
 
     default = replace(run.Experiment(), **quick_settings())
     paper_training = replace(default, goals="local", chain=False, random_goals=0.0)
-    for s, trust in ((default, 0.99 ** run.PLANNERS[default.planner].max_segment),
+    for s, cutoff in ((default, 0.99 ** run.PLANNERS[default.planner].max_segment),
                      (paper_training, None)):
         env, rng = gym.make("CartPole-v1"), np.random.default_rng(0)
         cfg = run.make_config(s, "planner")
         agent, buffer = Agent(4, 2, cfg, rng), ReplayBuffer(10_000, 4)
         delta = goal_scale(env, rng, cfg.delta_steps)
-        while len(buffer) < 2000:  # trained enough that some pairs are trusted, some not
+        while len(buffer) < 2000:  # trained enough that some pairs are usable, some not
             goal_episode(env, agent, buffer, delta, rng)
         calls.clear()
         assert evaluate(s, agent, buffer, delta, False) == evaluate(s, agent, buffer, delta, True)
-        assert calls[0][0] == trust
-        if trust is not None:
+        assert calls[0][0] == cutoff
+        if cutoff is not None:
             assert 0.05 < calls[0][1].mean() < 0.95
 
 
@@ -178,7 +179,7 @@ def test_a_planner_refuses_a_preplan_of_another_cut_off():
     agent = Agent(4, 2, AgentConfig(hidden=(16, 16)), rng)
     W = rng.standard_normal((20, 4)).astype(np.float32)
     preplan = pair_values(agent, W, W)
-    preplan["V"] = rng.uniform(0.5, 0.99, (20, 20)).astype(np.float32)  # some pairs trusted
+    preplan["V"] = rng.uniform(0.5, 0.99, (20, 20)).astype(np.float32)  # some pairs usable
     preplan["usable"] = usable = usable_pairs(preplan["V"] >= 0.99 ** 3)
     for k in ("R", "V_target", "R_target"):
         preplan[k][~usable] = np.nan
