@@ -52,6 +52,7 @@ class AgentConfig:
     # Beyond the paper, off by default (tests/test_learner.py; not confirmed on CartPole):
     clip_target: bool = False           # y_Q clipped to V_g's range [0, 1], as HER clips its targets
     act_on_target: bool = False         # pi_g and V_g read from Q' wherever the agent acts or plans
+    relative_goals: bool = False        # the UVFA reads (s, g - s) instead of (s, g)
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else."""
@@ -226,14 +227,19 @@ class Agent:
         gamma^d (1 - gamma) between a far goal's best action and the next."""
         return [net.target if self.cfg.act_on_target else net.online for net in self.Qs]
 
+    def inputs(self, s, g):
+        """The UVFA's input rows x = concat(s, g); with cfg.relative_goals (beyond the
+        paper) concat(s, g - s), the goal as the displacement still to go."""
+        relative = self.cfg.relative_goals and self.goal_conditioned
+        return np.concatenate([s, g - s if relative else g], axis=-1)
+
     def q_values(self, s, g):
         """Q(s, ., g) for a batch (or one) of states and goals (the members' mean)."""
         s, g = np.broadcast_arrays(*np.atleast_2d(s, g))
-        x = np.concatenate([s, g], axis=-1)
-        return ensemble_mean([q(x) for q in self.acting()])
+        return ensemble_mean([q(self.inputs(s, g)) for q in self.acting()])
 
     def policy_values(self, x):
-        """For rows x = concat(s, g): pi_g(s) = argmax_a Q(s, a, g) (the members' mean) and
+        """For rows x = inputs(s, g): pi_g(s) = argmax_a Q(s, a, g) (the members' mean) and
         V_g(s) = Q(s, pi_g(s), g), with an ensemble the members' lowest."""
         qs = [q(x) for q in self.acting()]
         a = np.argmax(ensemble_mean(qs), axis=1)
@@ -267,7 +273,7 @@ class Agent:
         discount = cfg.gamma * (1.0 - done.astype(np.float32))  # gamma (1 - d)
         # (s, g) and (s', g) in one forward pass of 2B rows: the update is bound by the
         # number of NumPy calls, not by arithmetic.
-        x = np.concatenate([np.concatenate([s, g], 1), np.concatenate([s2, g], 1)])
+        x = np.concatenate([self.inputs(s, g), self.inputs(s2, g)])
         clip = np.minimum if cfg.clipped else lambda online, target: target  # Eq. 6; Eq. 5
 
         Q = Outputs(self.Qs, x)
@@ -415,7 +421,7 @@ def gc_evaluate(env, agent, delta, rng, episodes):
     for _ in range(episodes):
         s, _ = env.reset(seed=int(rng.integers(2**31)))
         g = sample_goal(np.asarray(s, np.float32), delta, rng, agent.cfg.goal_d)
-        estimate += float(agent.policy_values(np.concatenate([s, g])[None])[1][0])
+        estimate += float(agent.policy_values(agent.inputs(s, g)[None])[1][0])
         t, done = 0, False
         while not done:
             s, _, terminated, truncated, _ = env.step(agent.act(s, g))
@@ -461,7 +467,7 @@ def distance_calibration(agent, buffer, rng, pairs_per_k=128, far=40, short=20):
         return {}
     ij = np.concatenate(list(pairs.values()))
     k = np.concatenate([np.full(len(v), k) for k, v in pairs.items()])
-    V = agent.policy_values(np.concatenate([buffer.s[ij[:, 0]], buffer.s[ij[:, 1]]], axis=1))[1]
+    V = agent.policy_values(agent.inputs(buffer.s[ij[:, 0]], buffer.s[ij[:, 1]]))[1]
     gamma = agent.cfg.gamma
     d = np.log(np.clip(V.astype(np.float64), np.finfo(np.float32).tiny, gamma)) / np.log(gamma)
     out = {f"calib_d_k{key}": float(np.median(d[k == key])) for key in pairs}

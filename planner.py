@@ -133,7 +133,7 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, cutoff=None, memory
     rows_per_chunk = max(1, chunk_pairs // m)
     for lo in range(0, n, rows_per_chunk):
         hi = min(n, lo + rows_per_chunk)
-        x = np.concatenate([np.repeat(S[lo:hi], m, axis=0), np.tile(G, (hi - lo, 1))], axis=1)
+        x = agent.inputs(np.repeat(S[lo:hi], m, axis=0), np.tile(G, (hi - lo, 1)))
         a, V = agent.policy_values(x)
         pick = np.arange(len(a))
         out["a"][lo:hi] = a.reshape(hi - lo, m)

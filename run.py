@@ -80,6 +80,7 @@ class Experiment:
     critics: int = 1             # `planner`'s ensemble of independent (Q, R) pairs (SoRB: 3)
     clip_target: bool = False    # `planner`'s y_Q clipped to [0, 1] (AgentConfig.clip_target)
     act_on_target: bool = False  # `planner`'s pi_g and V_g read from Q' (AgentConfig.act_on_target)
+    relative_goals: bool = False  # every UVFA reads (s, g - s): input handling, so both settings
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
     exact: bool = False          # MountainCar: the planner's decomposition against exact values
 
@@ -285,11 +286,13 @@ def methods_of(exp):
 
 def make_config(exp, method):
     """The AgentConfig of `method` in the experiment exp: how it trains (Algorithm 1).
-    `planner_paper` trains as in the paper (its goals and HER window), `dqn` its one Q."""
+    `planner_paper` trains as in the paper (its goals and HER window), `dqn` its one Q;
+    --relative-goals, input handling the paper is silent on, holds for both agents."""
+    learner = dict(hidden=tuple(exp.hidden), relative_goals=exp.relative_goals and method != "dqn")
     if method == "planner_paper":
-        return AgentConfig(hidden=tuple(exp.hidden))
-    return AgentConfig(hidden=tuple(exp.hidden), clipped=method != "planner_noclip",
-                       goals=exp.goals, chain=exp.chain, her_window=exp.her_window or None,
+        return AgentConfig(**learner)
+    return AgentConfig(**learner, clipped=method != "planner_noclip", goals=exp.goals,
+                       chain=exp.chain, her_window=exp.her_window or None,
                        random_goals=exp.random_goals, critics=1 if method == "dqn" else exp.critics,
                        clip_target=exp.clip_target and method != "dqn",
                        act_on_target=exp.act_on_target and method != "dqn")
@@ -696,6 +699,8 @@ def parse_settings(argv):
                    help="`planner`'s y_Q clipped to V_g's range [0, 1] (beyond the paper)")
     p.add_argument("--act-on-target", action="store_true", default=None,
                    help="`planner`'s pi_g and V_g read from the target networks Q' (beyond the paper)")
+    p.add_argument("--relative-goals", action="store_true", default=None,
+                   help="the UVFAs read (s, g - s) instead of (s, g), in the paper's setting too")
     p.add_argument("--exact", action="store_true", default=None,
                    help="MountainCar: at every evaluation, the planner's decomposition against "
                         "exact distances (exact.py; about a minute per evaluation)")

@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gcplan
+import planner
 from gcplan import (Agent, AgentConfig, dqn_episode, goal_episode, goal_scale, knn_density, reached,
                     sample_goal)
 from replay import ReplayBuffer
@@ -279,6 +280,33 @@ def test_act_on_target_reads_pi_g_and_v_g_from_the_target_networks():
         assert [agent.act(s[:STATE_DIM], s[STATE_DIM:]) for s in x] == list(np.argmax(Q, axis=1))
     other = np.argmax(agent.Q.online(x), axis=1)
     assert (other != a).any()
+
+
+@settings(deadline=None, max_examples=25)
+@given(seed=st.integers(0, 2**31 - 1), clipped=st.booleans())
+def test_relative_goals_feed_the_displacement_g_minus_s_everywhere(seed, clipped):
+    """With relative_goals the UVFA reads (s, g - s). Its first layer is linear, x W_1 =
+    s (W_s - W_g) + g W_g for x = (s, g - s), so an agent on (s, g) whose first-layer rows
+    are (W_s - W_g, W_g) computes the same function: their Q values, TD losses (on the
+    s and s' rows alike) and pre-plans agree within float32 rounding, and a mistake at
+    any one place that builds the input breaks the agreement."""
+    relative = make_agent(clipped, seed % 1000, relative_goals=True)
+    absolute = make_agent(clipped, seed % 1000)
+    for rel, ab in zip([n for td in relative.Qs + relative.Rs for n in (td.online, td.target)],
+                       [n for td in absolute.Qs + absolute.Rs for n in (td.online, td.target)]):
+        W = rel.params[0]
+        ab.params[0][:STATE_DIM] = W[:STATE_DIM] - W[STATE_DIM:]
+        ab.params[0][STATE_DIM:] = W[STATE_DIM:]
+    batch = make_batch(relative, seed)
+    s, g = batch["s"], batch["g"]
+    np.testing.assert_allclose(relative.q_values(s, g), absolute.q_values(s, g), rtol=1e-4, atol=1e-5)
+    plain = make_agent(clipped, seed % 1000)  # the untransformed weights read (s, g): another function
+    assert np.abs(plain.q_values(s, g) - relative.q_values(s, g)).max() > 1e-3
+    np.testing.assert_allclose(planner.pair_values(relative, s[:6], g[:5])["V"],
+                               planner.pair_values(absolute, s[:6], g[:5])["V"], rtol=1e-4, atol=1e-5)
+    lr, la = relative.update(batch), absolute.update(batch)
+    for name in ("loss_q", "loss_r"):
+        np.testing.assert_allclose(lr[name], la[name], rtol=1e-4, atol=1e-7)
 
 
 # ---- beyond the paper: an ensemble of critics (SoRB) ------------------------------------------

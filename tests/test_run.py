@@ -208,6 +208,16 @@ def test_learner_options_reach_planner_alone(tmp_path, flag, field):
         == [True, False, False]
 
 
+def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
+    """--relative-goals is input handling, not a setting of the paper's: the paper's agent
+    reads (s, g - s) too, so it alone trains no planner_paper; DQN has no goal to read."""
+    exp, _, _ = run.parse_settings(["cartpole", "--paper", "--relative-goals", "--out", str(tmp_path)])
+    assert not run.beyond_paper(exp) and run.methods_of(exp) == ["planner", "dqn"]
+    both = replace(exp, goals="frontier")
+    assert [run.make_config(both, m).relative_goals for m in ("planner", "planner_paper", "dqn")] \
+        == [True, True, False]
+
+
 @pytest.mark.parametrize("args, message", [
     (["pendulum"], "unknown environment 'pendulum'; choose from cartpole, mountaincar or a "
                    "registered gymnasium id with a Box observation and Discrete actions (e.g. "
