@@ -488,6 +488,10 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
 
 BAND = "mean over seeds; band: +-1 std, cut to the seeds' min-max"
 
+# Fig. 1a/1b as the paper's text gives them: "the return increases steadily, from about
+# 0.04 to 0.12 for CartPole-v1 and about 0.2 to 0.6 in MountainCar-v0" (drawn beside ours)
+PAPER_GC_RETURN = {"CartPole-v1": (0.04, 0.12), "MountainCar-v0": (0.2, 0.6)}
+
 
 def _pyplot():
     """matplotlib.pyplot, imported only to draw: it takes 0.5 s to import, which every
@@ -547,12 +551,17 @@ def draw_figures(table, out, env_name):
         present = [(m, k, label) for m, k, label in lines if (m, k) in table]
         if not present or (name.startswith("ablation_") and not ablation):
             continue
-        fig, ax = _pyplot().subplots(figsize=(6, 4))
+        fig, ax, span = *_pyplot().subplots(figsize=(6, 4)), []
         for method, metric, label in present:
             x, mean, lo, hi = _curve(table[(method, metric)])
+            span += [x[0], x[-1]]
             line, = ax.plot(x, mean, "--" if metric.endswith("_est") else "-",
                             label=f"{method}, {label} ({len(table[(method, metric)])} seeds)")
             ax.fill_between(x, lo, hi, alpha=0.25, color=line.get_color())
+        if name == "gc_return.png" and ENVS[env_name] in PAPER_GC_RETURN:
+            first, last = PAPER_GC_RETURN[ENVS[env_name]]
+            ax.plot([min(span), max(span)], [first, last], "k:",
+                    label=f"the paper (Sec. 4.3's text): about {first} -> {last} over training")
         _save(fig, ax, os.path.join(out, name), f"{ENVS[env_name]}: {title}", "training steps",
               ylabel, dict(fontsize=7, title=BAND, title_fontsize=7))
         written.append(name)
