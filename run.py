@@ -552,6 +552,8 @@ def draw_figures(table, out, env_name):
         if not present or (name.startswith("ablation_") and not ablation):
             continue
         fig, ax, span = *_pyplot().subplots(figsize=(6, 4)), []
+        if len(present) > 10:  # beyond the default cycle's 10 colours, none repeats
+            ax.set_prop_cycle(color=_pyplot().cm.tab20.colors)
         for method, metric, label in present:
             x, mean, lo, hi = _curve(table[(method, metric)])
             span += [x[0], x[-1]]
