@@ -660,6 +660,9 @@ class TowardsGoal:
     def __init__(self):
         self.goals = []
 
+    def inputs(self, s, g):
+        return np.concatenate([s, g], axis=-1)
+
     def policy_values(self, x):
         g = x[0, 1]
         self.goals.append(float(g))
