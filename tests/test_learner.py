@@ -263,7 +263,7 @@ def learner_against_optimum(env, agent, delta, exact_values, seed, episodes=300)
     Also checks that gc_evaluate's estimate is the mean V_g(s_0) on these same pairs."""
     S, G = evaluation_pairs(env, delta, seed, episodes, agent.cfg.goal_d)
     true, estimate = gc_evaluate(env, agent, delta, np.random.default_rng(seed), episodes)
-    V = agent.policy_values(np.concatenate([S, G], 1))[1].astype(np.float64)
+    V = agent.policy_values(agent.inputs(S, G))[1].astype(np.float64)
     assert estimate == pytest.approx(V.mean(), rel=1e-5)  # the same pairs as gc_evaluate's
     V_star = exact_values(env, S, G)
     ok = V_star > 0
@@ -403,7 +403,7 @@ def test_learner_values_stay_in_their_range_on_a_larger_grid(monkeypatch):
     monkeypatch.setattr(gcplan, "sample_goal", cell_goal(grid.half))
     agent = train(grid, GRID_DELTA, 10_000, seed=0)
     S, G = evaluation_pairs(grid, GRID_DELTA, 1000, 300, agent.cfg.goal_d)
-    V = agent.policy_values(np.concatenate([S, G], 1))[1]
+    V = agent.policy_values(agent.inputs(S, G))[1]
     assert grid_values(grid, S, G).max() <= GAMMA  # V* itself: gamma^{d*} with d* >= 1
     assert V.mean() <= GAMMA, (V.mean(), V.max())
 
