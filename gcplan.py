@@ -228,8 +228,8 @@ class Agent:
         return [net.target if self.cfg.act_on_target else net.online for net in self.Qs]
 
     def inputs(self, s, g):
-        """The UVFA's input rows x = concat(s, g); with cfg.relative_goals (beyond the
-        paper) concat(s, g - s), the goal as the displacement still to go."""
+        """The input rows x of the UVFA Q(s, a, g) (Sec. 3.2): concat(s, g); with
+        cfg.relative_goals (beyond the paper) concat(s, g - s), the displacement still to go."""
         relative = self.cfg.relative_goals and self.goal_conditioned
         return np.concatenate([s, g - s if relative else g], axis=-1)
 

@@ -101,7 +101,8 @@ class Experiment:
 # frontier goals, goal chaining, a quarter of the minibatch goals drawn from the buffer.
 BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
 
-# The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper).
+# The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper);
+# --relative-goals is input handling and holds for both settings, so it is not among them.
 PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0, critics=1,
              clip_target=False, act_on_target=False, planner="paper")
 
@@ -271,9 +272,9 @@ def plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta, prepl
 # ---- what each method trains and plans with ------------------------------------------
 
 def beyond_paper(exp):
-    """Whether `planner` trains or plans differently from the paper in the experiment exp."""
-    return (exp.goals != "local" or exp.chain or exp.her_window != 10 or exp.random_goals > 0
-            or exp.spread > 0 or exp.critics > 1 or exp.clip_target or exp.act_on_target)
+    """Whether `planner` trains or plans differently from the paper in the experiment exp:
+    any setting of PAPER but the planner variant (which `planner_paper` does not share)."""
+    return any(getattr(exp, name) != value for name, value in PAPER.items() if name != "planner")
 
 
 def methods_of(exp):
@@ -288,14 +289,15 @@ def make_config(exp, method):
     """The AgentConfig of `method` in the experiment exp: how it trains (Algorithm 1).
     `planner_paper` trains as in the paper (its goals and HER window), `dqn` its one Q;
     --relative-goals, input handling the paper is silent on, holds for both agents."""
-    learner = dict(hidden=tuple(exp.hidden), relative_goals=exp.relative_goals and method != "dqn")
+    if method == "dqn":  # no goals: none of the goal-conditioned options applies
+        return AgentConfig(hidden=tuple(exp.hidden))
     if method == "planner_paper":
-        return AgentConfig(**learner)
-    return AgentConfig(**learner, clipped=method != "planner_noclip", goals=exp.goals,
-                       chain=exp.chain, her_window=exp.her_window or None,
-                       random_goals=exp.random_goals, critics=1 if method == "dqn" else exp.critics,
-                       clip_target=exp.clip_target and method != "dqn",
-                       act_on_target=exp.act_on_target and method != "dqn")
+        return AgentConfig(hidden=tuple(exp.hidden), relative_goals=exp.relative_goals)
+    return AgentConfig(hidden=tuple(exp.hidden), relative_goals=exp.relative_goals,
+                       clipped=method != "planner_noclip", goals=exp.goals, chain=exp.chain,
+                       her_window=exp.her_window or None, random_goals=exp.random_goals,
+                       critics=exp.critics, clip_target=exp.clip_target,
+                       act_on_target=exp.act_on_target)
 
 
 def plan_config(exp, method):
@@ -551,7 +553,8 @@ def draw_figures(table, out, env_name):
         present = [(m, k, label) for m, k, label in lines if (m, k) in table]
         if not present or (name.startswith("ablation_") and not ablation):
             continue
-        fig, ax, span = *_pyplot().subplots(figsize=(6, 4)), []
+        fig, ax = _pyplot().subplots(figsize=(6, 4))
+        span = []  # the steps drawn, for the paper's line beside them
         if len(present) > 10:  # beyond the default cycle's 10 colours, none repeats
             ax.set_prop_cycle(color=_pyplot().cm.tab20.colors)
         for method, metric, label in present:
