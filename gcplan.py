@@ -50,7 +50,7 @@ class AgentConfig:
     random_goals: float = 0.0           # share of minibatch goals drawn uniformly from the buffer
     critics: int = 1                    # independent (Q, R) pairs with their targets (SoRB: 3)
     # Beyond the paper, off by default (tests/test_learner.py; not confirmed on CartPole):
-    clip_target: bool = False           # y_Q clipped to V_g's range [0, 1], as HER clips its targets
+    clip_target: bool = False           # y_Q clipped to V_g's range [0, gamma], as HER clips its targets
     act_on_target: bool = False         # pi_g and V_g read from Q' wherever the agent acts or plans
     relative_goals: bool = False        # the UVFA reads (s, g - s) instead of (s, g)
 
@@ -255,21 +255,25 @@ class Agent:
         """The update step of Algorithm 1 on one minibatch; returns the losses.
 
         a'  = argmax_b Q(s', b, g)                                  (Eq. 5: argmax_b Q'(s', b, g))
-        y_Q = r_g + gamma (1 - d) min(Q(s', a', g), Q'(s', a', g))  (Eq. 6; Eq. 5: Q'(s', a', g))
-        y_R = r   + gamma (1 - d) min(R(s', a', g), R'(s', a', g))  (Eq. 4, with Eq. 6 or 5)
+        y_Q = gamma r_g + gamma (1 - d) min(Q(s', a', g), Q'(s', a', g))  (Eq. 6; Eq. 5: Q'(s', a', g))
+        y_R = r         + gamma (1 - d) min(R(s', a', g), R'(s', a', g))  (Eq. 4, with Eq. 6 or 5)
         L_Q = mean (y_Q - Q(s, a, g))^2,   L_R = mean 1[a = pi_g(s)] (y_R - R(s, a, g))^2
         d = 1[terminated or r_g = 1]: a goal episode ends where g is reached.
-        The DQN baseline: g = 0, r in place of r_g, d = terminated, no R.
+        gamma r_g: Sec. 3.2 defines V_g(s) = E[sum_t gamma^(t+1) r_g(s_(t+1))] = E[gamma^T],
+        the value Lemma 1 composes (R_w(s) + V_w(s) V(w)); Algorithm 1's loss, r_g +
+        gamma Q' (1 - d), would learn E[gamma^(T-1)], 1/gamma more per segment.
+        The DQN baseline: g = 0, r in place of gamma r_g, d = terminated, no R.
         An ensemble: a' and pi_g(s) from the members' mean Q, each member's y its own.
-        cfg.clip_target (beyond the paper): y_Q clipped to [0, 1], where V_g lies.
+        cfg.clip_target (beyond the paper): y_Q clipped to [0, gamma], where V_g lies.
         """
         cfg, s, a, r, s2 = self.cfg, batch["s"], batch["a"], batch["r"], batch["s2"]
         B = len(a)
         if self.goal_conditioned:
             g, r_g = batch["g"], batch["r_g"]
             done = batch["terminated"] | (r_g == 1)
+            reward_q = cfg.gamma * r_g  # reaching g at step T is worth gamma^T (Sec. 3.2)
         else:
-            g, r_g, done = np.zeros_like(s), r, batch["terminated"]
+            g, reward_q, done = np.zeros_like(s), r, batch["terminated"]
         discount = cfg.gamma * (1.0 - done.astype(np.float32))  # gamma (1 - d)
         # (s, g) and (s', g) in one forward pass of 2B rows: the update is bound by the
         # number of NumPy calls, not by arithmetic.
@@ -279,9 +283,9 @@ class Agent:
         Q = Outputs(self.Qs, x)
         pi = np.argmax(ensemble_mean(Q.online), axis=-1)  # pi_g(s) and pi_g(s'), 2B rows
         a2 = pi[B:] if cfg.clipped else np.argmax(ensemble_mean(Q.target_s2), axis=-1)  # a'
-        y_Q = r_g + discount * at(clip(Q.s2, Q.target_s2), a2)
-        if self.goal_conditioned and cfg.clip_target:  # V_g(s) = E[gamma^T] lies in [0, 1]
-            y_Q = np.clip(y_Q, 0.0, 1.0)
+        y_Q = reward_q + discount * at(clip(Q.s2, Q.target_s2), a2)
+        if self.goal_conditioned and cfg.clip_target:  # V_g(s) = E[gamma^T] lies in [0, gamma]
+            y_Q = np.clip(y_Q, 0.0, cfg.gamma)
         losses = {"loss_q": Q.loss_grad(a, y_Q)}
         if self.goal_conditioned:
             R = Outputs(self.Rs, x)

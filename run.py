@@ -78,15 +78,18 @@ class Experiment:
     random_goals: float = 0.0    # share of `planner`'s minibatch goals drawn from the buffer
     spread: int = 0              # `planner`'s W by farthest-point sampling from this many states
     critics: int = 1             # `planner`'s ensemble of independent (Q, R) pairs (SoRB: 3)
+    batch_size: int = 32         # `planner`'s minibatch per TD update (the paper: 32)
     clip_target: bool = False    # `planner`'s y_Q clipped to [0, 1] (AgentConfig.clip_target)
     act_on_target: bool = False  # `planner`'s pi_g and V_g read from Q' (AgentConfig.act_on_target)
     relative_goals: bool = False  # every UVFA reads (s, g - s): input handling, so both settings
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
     exact: bool = False          # MountainCar: the planner's decomposition against exact values
+    keep_agents: bool = False    # keep every evaluation's agent, not only the last (replan --step)
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else (named as the flags)."""
-        for name in ("steps", "eval_every", "waypoints", "plan_episodes", "gc_episodes", "critics"):
+        for name in ("steps", "eval_every", "waypoints", "plan_episodes", "gc_episodes", "critics",
+                     "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if min(self.her_window, self.spread, self.jobs) < 0 or not 0 <= self.random_goals <= 1:
@@ -104,7 +107,7 @@ BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper);
 # --relative-goals is input handling and holds for both settings, so it is not among them.
 PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0, critics=1,
-             clip_target=False, act_on_target=False, planner="paper")
+             batch_size=32, clip_target=False, act_on_target=False, planner="paper")
 
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
@@ -164,8 +167,10 @@ def train_method(method, exp, seed, delta, out):
             results[method].update(best)
             rows += record(results, out, seed, method, step)
             if waypoints is not None:  # the agent, to plan again (`python run.py replan`)
-                agent.save(os.path.join(out, f"seed{seed}_{method}.npz"), waypoints=waypoints,
-                           delta=delta, reward_range=buffer.reward_range())
+                arrays = dict(waypoints=waypoints, delta=delta, reward_range=buffer.reward_range())
+                agent.save(os.path.join(out, f"seed{seed}_{method}.npz"), **arrays)
+                if exp.keep_agents:  # and this evaluation's, kept (`replan --step`)
+                    agent.save(os.path.join(out, f"seed{seed}_{method}_step{step}.npz"), **arrays)
             next_eval += exp.eval_every
     return rows
 
@@ -296,7 +301,7 @@ def make_config(exp, method):
     return AgentConfig(hidden=tuple(exp.hidden), relative_goals=exp.relative_goals,
                        clipped=method != "planner_noclip", goals=exp.goals, chain=exp.chain,
                        her_window=exp.her_window or None, random_goals=exp.random_goals,
-                       critics=exp.critics, clip_target=exp.clip_target,
+                       critics=exp.critics, batch_size=exp.batch_size, clip_target=exp.clip_target,
                        act_on_target=exp.act_on_target)
 
 
@@ -661,6 +666,8 @@ def run_command(argv):
     r.add_argument("run_dir", metavar="RUN_FOLDER")
     r.add_argument("--episodes", type=int, default=20, help="episodes per agent and variant")
     r.add_argument("--jobs", type=int, default=0, help="parallel processes (default: cores)")
+    r.add_argument("--step", type=int, help="the agents kept at this step (--keep-agents) "
+                   "instead of the last")
     b = sub.add_parser("bench", help="the hot paths and the training loop",
                        description=bench.__doc__)
     b.add_argument("--quick", action="store_true", help="a few seconds, with a tiny network")
@@ -672,7 +679,7 @@ def run_command(argv):
     if a.command == "replan":
         if a.episodes < 1 or a.jobs < 0:
             raise SystemExit(_fail("replan needs --episodes >= 1 and --jobs >= 0"))
-        return replan(a.run_dir, a.episodes, a.jobs)
+        return replan(a.run_dir, a.episodes, a.jobs, a.step)
     if a.command == "bench":
         return bench(a.quick, a.out)
     return report(a.run_dir)
@@ -709,6 +716,8 @@ def parse_settings(argv):
                    "from this many buffer states (0: uniform, the paper)")
     p.add_argument("--critics", type=int, help="`planner`'s ensemble size: independent (Q, R) "
                    "pairs, read by their lowest value (the paper: 1)")
+    p.add_argument("--batch-size", type=int, help="`planner`'s minibatch per TD update "
+                   "(the paper: 32)")
     p.add_argument("--clip-target", action="store_true", default=None,
                    help="`planner`'s y_Q clipped to V_g's range [0, 1] (beyond the paper)")
     p.add_argument("--act-on-target", action="store_true", default=None,
@@ -718,6 +727,9 @@ def parse_settings(argv):
     p.add_argument("--exact", action="store_true", default=None,
                    help="MountainCar: at every evaluation, the planner's decomposition against "
                         "exact distances (exact.py; about a minute per evaluation)")
+    p.add_argument("--keep-agents", action="store_true", default=None,
+                   help="keep every evaluation's planner agents, to plan again on any of them "
+                        "(replan --step)")
     p.add_argument("--paper", action="store_true",
                    help="the paper's setting alone: its goals, HER window and planner")
     p.add_argument("--quick", action="store_true", help="a tiny run of the same code path")
@@ -869,14 +881,18 @@ def _check_agent(path, env):
         raise ValueError(f"{path}: no positive delta (the reach test's scale) saved with the agent")
 
 
-def replan(run_dir, episodes=20, jobs=0):
+def replan(run_dir, episodes=20, jobs=0, step=None):
     """python run.py replan RUN: every planner variant on the final planner agents of a
-    run (the same agents and waypoints for each variant), as replan.md and replan.csv.
+    run (the same agents and waypoints for each variant), as replan.md and replan.csv;
+    with --step N on the agents kept at step N (--keep-agents), as replan_stepN.md/.csv.
     A file that cannot be replanned is listed and left out; exit code 2 if there is one."""
 
-    paths = sorted(glob.glob(os.path.join(run_dir, "seed*_planner.npz")))
+    suffix = "" if step is None else f"_step{step}"
+    pattern = f"seed*_planner{suffix}.npz"
+    paths = sorted(glob.glob(os.path.join(run_dir, pattern)))
     if not paths:
-        raise SystemExit(_fail(f"no seed*_planner.npz in {run_dir!r}: give a run's folder"))
+        kept = "" if step is None else " (agents are kept at every evaluation with --keep-agents)"
+        raise SystemExit(_fail(f"no {pattern} in {run_dir!r}: give a run's folder{kept}"))
     try:
         env_name = _run_config(run_dir)["settings"]["env"]
         env = gym.make(ENVS[env_name])
@@ -902,7 +918,8 @@ def replan(run_dir, episodes=20, jobs=0):
             except ValueError as e:  # e.g. a diverged agent's non-finite values
                 bad.setdefault(task[0], f"{task[0]}: planner {task[2]}: {e}")
     results = [r for r in results if r["path"] not in bad]  # every variant on the same agents
-    lines = [f"# {env.spec.id}: planner variants on the agents of {run_dir}",
+    at = "" if step is None else f" at step {step}"
+    lines = [f"# {env.spec.id}: planner variants on the agents of {run_dir}{at}",
              f"({len(paths) - len(bad)} seeds, {episodes} episodes each; mean +- std over "
              "seeds)", "",
              "| variant | return | worst episode | discounted return | estimate V(s0) | "
@@ -924,8 +941,8 @@ def replan(run_dir, episodes=20, jobs=0):
     writer = csv.DictWriter(table, REPLAN_FIELDS)
     writer.writeheader()
     writer.writerows(results)
-    atomic_write(os.path.join(run_dir, "replan.csv"), table.getvalue())
-    atomic_write(os.path.join(run_dir, "replan.md"), text)
+    atomic_write(os.path.join(run_dir, f"replan{suffix}.csv"), table.getvalue())
+    atomic_write(os.path.join(run_dir, f"replan{suffix}.md"), text)
     print(text)
     for message in bad.values():
         _fail(message)

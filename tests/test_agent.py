@@ -145,9 +145,11 @@ def make_batch(agent, seed):
     return dict(s=s, a=a.astype(np.int64), r=r, r_g=r_g, s2=s2, g=g, terminated=terminated)
 
 
-def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_on_policy=True):
+def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_on_policy=True,
+                 reward_scale=None):
     """The TD targets and losses of Algorithm 1 / Eq. 4-6, computed from the networks'
-    outputs before the update."""
+    outputs before the update; the goal reward r_g counts gamma r_g (Sec. 3.2's V_g =
+    E[gamma^T]) unless reward_scale says otherwise."""
     gamma = agent.cfg.gamma
     g = batch["g"] if goal_conditioned else np.zeros_like(batch["s"])
     x = np.concatenate([batch["s"], g], 1)
@@ -163,8 +165,10 @@ def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_o
     else:
         a1 = np.argmax(Qt, axis=1)
         boot_q = Qt[rows, a1]
+    if reward_scale is None:
+        reward_scale = gamma if goal_conditioned else 1.0
     reward = batch["r_g"] if goal_conditioned else batch["r"]
-    y_q = reward.astype(np.float64) + cont * boot_q
+    y_q = reward_scale * reward.astype(np.float64) + cont * boot_q
     out = {"x": x, "y_q": y_q, "loss_q": np.mean((Qs[rows, a] - y_q) ** 2)}
     if goal_conditioned:
         Rs, Rn, Rt = q64(agent.R.online, x), q64(agent.R.online, x2), q64(agent.R.target, x2)
@@ -213,7 +217,8 @@ def test_update_losses_match_hand_targets(clipped, seed):
                hand_targets(agent, batch, clipped, done=batch["terminated"])["loss_q"],
                hand_targets(agent, batch, clipped, done=np.ones(B, bool))["loss_q"],
                hand_targets(agent, batch, clipped, done=np.zeros(B, bool))["loss_q"],
-               hand_targets(agent, batch, clipped, done=truncated_as_terminal)["loss_q"]]
+               hand_targets(agent, batch, clipped, done=truncated_as_terminal)["loss_q"],
+               hand_targets(agent, batch, clipped, reward_scale=1.0)["loss_q"]]  # E[gamma^(T-1)]
     wrong_r = [hand_targets(agent, batch, not clipped)["loss_r"],
                hand_targets(agent, batch, clipped, done=batch["terminated"])["loss_r"],
                hand_targets(agent, batch, clipped, mask_on_policy=False)["loss_r"],
@@ -228,6 +233,28 @@ def test_update_losses_match_hand_targets(clipped, seed):
     assert set(losses) == {"loss_q", "loss_r"}
     np.testing.assert_allclose(losses["loss_q"], exp["loss_q"], rtol=1e-5)
     np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5)
+
+
+@pytest.mark.parametrize("clipped", [True, False])
+def test_the_learned_goal_value_is_e_gamma_to_the_t(clipped):
+    """Sec. 3.2: V_g(s) = E[sum_t gamma^(t+1) r_g(s_(t+1))] = E[gamma^T], the value that
+    Lemma 1 composes. Agent.update on every transition of a 4-state chain (s' = clip(s +-
+    1, 0, 3), g = 3, so T = 3, 2, 1, 1 from states 0-3), repeated to convergence, learns
+    V_g(s) = gamma^T within 0.01; the target r_g + gamma (1 - d) Q' of Algorithm 1's loss
+    as printed would learn gamma^(T-1), 0.07-0.1 higher at gamma = 0.9."""
+    gamma = 0.9
+    cfg = AgentConfig(hidden=(32,), gamma=gamma, lr=3e-3, tau=0.05, batch_size=8, clipped=clipped)
+    agent = Agent(1, 2, cfg, np.random.default_rng(0))
+    s = np.repeat(np.arange(4.0), 2)[:, None].astype(np.float32)
+    a = np.tile([0, 1], 4)
+    s2 = np.clip(s + np.where(a == 0, -1, 1)[:, None], 0, 3).astype(np.float32)
+    g = np.full_like(s, 3.0)
+    batch = dict(s=s, a=a, r=np.zeros(8, np.float32), r_g=(s2[:, 0] == 3).astype(np.float32),
+                 s2=s2, g=g, terminated=np.zeros(8, bool))
+    for _ in range(3000):
+        agent.update(batch)
+    _, V = agent.policy_values(agent.inputs(s[::2], g[::2]))
+    np.testing.assert_allclose(V, gamma ** np.array([3.0, 2.0, 1.0, 1.0]), atol=0.01)
 
 
 @settings(deadline=None, max_examples=60)
@@ -251,15 +278,15 @@ def test_update_losses_random_batches(seed, clipped, terminated, r_g, actions):
 @settings(deadline=None, max_examples=30)
 @given(seed=st.integers(0, 2**32 - 1), clipped=st.booleans(), shift=st.floats(-3, 3))
 def test_clip_target_clips_y_q_to_the_range_of_v_g(seed, clipped, shift):
-    """With clip_target, L_Q is the loss against y_Q clipped to [0, 1]; L_R is untouched.
-    The networks' last bias is shifted so that the bootstraps leave [0, 1]."""
+    """With clip_target, L_Q is the loss against y_Q clipped to [0, gamma]; L_R is untouched.
+    The networks' last bias is shifted so that the bootstraps leave [0, gamma]."""
     agent = make_agent(clipped, seed % 1000, clip_target=True)
     for net in (agent.Q.online, agent.Q.target):
         net.params[-1][...] += np.float32(shift)
     batch = make_batch(agent, seed)
     exp = hand_targets(agent, batch, clipped)
     Qs = q64(agent.Q.online, exp["x"])[np.arange(B), batch["a"]]
-    loss_q = np.mean((Qs - np.clip(exp["y_q"], 0, 1)) ** 2)
+    loss_q = np.mean((Qs - np.clip(exp["y_q"], 0, agent.cfg.gamma)) ** 2)
     losses = agent.update(batch)
     np.testing.assert_allclose(losses["loss_q"], loss_q, rtol=1e-5, atol=1e-8)
     np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5, atol=1e-8)
@@ -338,7 +365,7 @@ def ensemble_hand_losses(agent, batch, clipped, shared=True):
         if not shared:
             a1, greedy = np.argmax(n if clipped else t, axis=1), np.argmax(q, axis=1)
         boot = np.minimum if clipped else (lambda online, target: target)
-        y_q = batch["r_g"] + cont * boot(n[rows, a1], t[rows, a1])
+        y_q = gamma * batch["r_g"] + cont * boot(n[rows, a1], t[rows, a1])
         losses["loss_q"].append(np.mean((q[rows, a] - y_q) ** 2))
         r, rn, rt = q64(R.online, x), q64(R.online, x2), q64(R.target, x2)
         y_r = batch["r"] + cont * boot(rn[rows, a1], rt[rows, a1])

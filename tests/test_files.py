@@ -341,6 +341,40 @@ def test_replan_lists_a_damaged_seed_and_replans_the_others(run_copy, damage):
         assert {r["path"] for r in csv.DictReader(f)} == {str(run_copy / "seed0_planner.npz")}
 
 
+def test_kept_agents_are_each_evaluations_and_replan_at_a_step(tmp_path):
+    """--keep-agents keeps every evaluation's planner agent (seedS_planner_stepN.npz), the
+    last one equal to the final agent's file, and does not change what is measured;
+    replan --step N replans the agents kept at step N, and a step without them is a
+    one-line error."""
+    settings = {**run.PRESETS["cartpole"], **run.QUICK, "seeds": (0,), "steps": 200,
+                "eval_every": 100}
+    rows = {}
+    for keep in (False, True):
+        out = tmp_path / f"keep{keep}"
+        out.mkdir()
+        exp = run.Experiment(**settings, keep_agents=keep)
+        rows[keep] = [r for r in run.run_method({"settings": asdict(exp), "seed": 0,
+                                                 "method": "planner", "out": str(out)})
+                      if r["metric"] != "plan_seconds"]
+    assert rows[True] == rows[False]
+    out = tmp_path / "keepTrue"
+    assert sorted(p.name for p in out.glob("seed0_planner*.npz")) == [
+        "seed0_planner.npz", "seed0_planner_step100.npz", "seed0_planner_step200.npz"]
+    assert not list((tmp_path / "keepFalse").glob("*_step*.npz"))
+    final, kept = (np.load(out / name) for name in ("seed0_planner.npz", "seed0_planner_step200.npz"))
+    assert final.files == kept.files and all(np.array_equal(final[k], kept[k]) for k in final.files)
+    first, _ = Agent.load(out / "seed0_planner_step100.npz")
+    last, _ = Agent.load(out / "seed0_planner_step200.npz")
+    assert not np.array_equal(first.Q.online.flat, last.Q.online.flat)  # trained in between
+    (out / "config.json").write_text(json.dumps({"settings": asdict(exp)}))
+    assert run.replan(str(out), episodes=1, jobs=1, step=100) == 0
+    with open(out / "replan_step100.csv", newline="") as f:
+        assert {r["path"] for r in csv.DictReader(f)} == {str(out / "seed0_planner_step100.npz")}
+    assert "at step 100" in (out / "replan_step100.md").read_text()
+    _one_line_error(_run("replan", str(out), "--step", "150"), "seed*_planner_step150.npz",
+                    "--keep-agents")
+
+
 def test_replan_with_a_config_for_the_other_environment(run_copy):
     config = json.loads((run_copy / "config.json").read_text())
     config["settings"]["env"] = "mountaincar"

@@ -197,15 +197,18 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
     assert [run.make_config(s, m).critics for m in ("planner", "planner_paper", "dqn")] == [3, 1, 1]
 
 
-@pytest.mark.parametrize("flag, field", [("--clip-target", "clip_target"),
-                                         ("--act-on-target", "act_on_target")])
-def test_learner_options_reach_planner_alone(tmp_path, flag, field):
-    """--clip-target and --act-on-target: beyond the paper, so the paper's setting is trained
-    beside; only `planner`'s AgentConfig has them, the paper's and DQN's keep the default."""
-    s, _, _ = run.parse_settings(["cartpole", flag, "--out", str(tmp_path / "run")])
-    assert getattr(s, field) and run.beyond_paper(s) and "planner_paper" in run.methods_of(s)
+@pytest.mark.parametrize("flags, field, value, paper", [
+    (["--clip-target"], "clip_target", True, False),
+    (["--act-on-target"], "act_on_target", True, False),
+    (["--batch-size", "128"], "batch_size", 128, 32)])
+def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, paper):
+    """--clip-target, --act-on-target and --batch-size: beyond the paper, so the paper's
+    setting is trained beside; only `planner`'s AgentConfig has them, the paper's and
+    DQN's keep the paper's value."""
+    s, _, _ = run.parse_settings(["cartpole", *flags, "--out", str(tmp_path / "run")])
+    assert getattr(s, field) == value and run.beyond_paper(s) and "planner_paper" in run.methods_of(s)
     assert [getattr(run.make_config(s, m), field) for m in ("planner", "planner_paper", "dqn")] \
-        == [True, False, False]
+        == [value, paper, paper]
 
 
 def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
@@ -234,6 +237,7 @@ def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
     (["cartpole", "--steps", "100", "--eval-every", "200"], "--eval-every (200) is larger than --steps (100)"),
     (["cartpole", "--steps", "ten"], "invalid int value"),
     (["cartpole", "--critics", "0"], "--critics must be positive, got 0"),
+    (["cartpole", "--batch-size", "0"], "--batch-size must be positive, got 0"),
     (["cartpole", "--out", "/proc/not-here"], "is not writable"),
 ])
 def test_bad_input_is_a_one_line_error(args, message):
