@@ -53,6 +53,8 @@ class AgentConfig:
     clip_target: bool = False           # y_Q clipped to V_g's range [0, gamma], as HER clips its targets
     act_on_target: bool = False         # pi_g and V_g read from Q' wherever the agent acts or plans
     relative_goals: bool = False        # the UVFA reads (s, g - s) instead of (s, g)
+    distance_bins: int = 0              # H > 0: Q(s, a, g) a distribution over the steps to g
+                                        # (SoRB's distributional critic); 0: the paper's scalar
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else."""
@@ -70,6 +72,9 @@ class AgentConfig:
             (self.lr > 0 and 0 <= self.tau <= 1, f"need lr > 0 and tau in [0, 1], got {self.lr}, {self.tau}"),
             (isinstance(self.critics, int) and not isinstance(self.critics, bool) and self.critics >= 1,
              f"critics must be an integer >= 1, got {self.critics!r}"),
+            (isinstance(self.distance_bins, int) and not isinstance(self.distance_bins, bool)
+             and (self.distance_bins == 0 or self.distance_bins >= 2),
+             f"distance_bins must be 0 or an integer >= 2, got {self.distance_bins!r}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -157,6 +162,23 @@ def at(values, actions):
     return values[..., np.arange(len(actions)), actions]
 
 
+def step_distribution(logits, bins):
+    """Distributional Q (AgentConfig.distance_bins = H): p_k(s, a, g) for T = k steps to g,
+    k = 1..H, the last bin holding "H or more, or never"; each action's softmax over its
+    H outputs: (..., n_actions * H) -> (..., n_actions, H)."""
+    z = logits.reshape(*logits.shape[:-1], -1, bins)
+    p = np.exp(z - z.max(-1, keepdims=True))
+    return p / p.sum(-1, keepdims=True)
+
+
+def step_weights(bins, gamma):
+    """gamma^k for k = 1..H-1, and 0 for the last bin: E[gamma^T] = p . weights counts a goal
+    H or more steps away as never reached (pessimistic, as SoRB caps its distances)."""
+    weights = gamma ** np.arange(1, bins + 1, dtype=np.float32)
+    weights[-1] = 0.0
+    return weights
+
+
 def ensemble_mean(values):
     """The members' mean along the first axis, the Q values pi_g is greedy on; one
     member's values unchanged, without a NumPy call."""
@@ -181,6 +203,22 @@ class Outputs:
         self.online = np.array([out for out, _ in passes])
         self.s, self.s2 = self.online[:, :B], self.online[:, B:]
         self.target_s2 = np.array([net.target(x[B:]) for net in members])
+
+    def cross_entropy_grad(self, a, target):
+        """Distributional Q (AgentConfig.distance_bins): L = -(1/B) sum_i sum_k t_ik log
+        p_k(s_i, a_i, g_i) of each member against the target distributions t (members, B,
+        H), and its gradient (p - t) / B on the logits of a_i; returns the members' mean L."""
+        B, rows = len(a), np.arange(len(a))
+        members, H = target.shape[0], target.shape[-1]
+        logits = self.s.reshape(members, B, -1, H)[:, rows, a]  # (members, B, H)
+        log_p = logits - logits.max(-1, keepdims=True)
+        log_p -= np.log(np.exp(log_p).sum(-1, keepdims=True))
+        dy = np.zeros(self.s.shape[:2] + (self.s.shape[-1] // H, H), self.s.dtype)
+        dy[:, rows, a] = (np.exp(log_p) - target) / B
+        for net, cache, dy_k in zip(self.members, self.caches, dy):
+            net.online.backward([c[:B] for c in cache], dy_k.reshape(B, -1))
+        losses = [float(-(t_k * lp).sum() / B) for t_k, lp in zip(target, log_p)]
+        return sum(losses) / len(losses)
 
     def loss_grad(self, a, y, weight=1.0):
         """L = (1/B) sum_i w_i (y_i - Q(s_i, a_i, g_i))^2 of each member and its gradient
@@ -207,10 +245,13 @@ class Agent:
     """
 
     def __init__(self, state_dim, n_actions, cfg, rng, goal_conditioned=True):
+        if cfg.distance_bins and not goal_conditioned:
+            raise ValueError("distance_bins is for goal reaching: the baseline's Q is a return")
         self.cfg, self.state_dim, self.n_actions = cfg, state_dim, n_actions
         self.goal_conditioned = goal_conditioned
         sizes = (2 * state_dim, *cfg.hidden, n_actions)
-        self.Qs = [TDNet(sizes, rng) for _ in range(cfg.critics)]
+        q_sizes = sizes[:-1] + (n_actions * (cfg.distance_bins or 1),)  # H outputs per action
+        self.Qs = [TDNet(q_sizes, rng) for _ in range(cfg.critics)]
         self.Rs = [TDNet(sizes, rng) for _ in range(cfg.critics)] if goal_conditioned else []
         self.Q, self.R = self.Qs[0], (self.Rs[0] if goal_conditioned else None)
         nets = self.Qs + self.Rs
@@ -233,15 +274,21 @@ class Agent:
         relative = self.cfg.relative_goals and self.goal_conditioned
         return np.concatenate([s, g - s if relative else g], axis=-1)
 
+    def values(self, out):
+        """Q(s, ., g) from a Q network's outputs `out`: the outputs themselves, or with
+        cfg.distance_bins = H the distribution's E[gamma^T] = sum_k p_k gamma^k."""
+        bins = self.cfg.distance_bins
+        return step_distribution(out, bins) @ step_weights(bins, self.cfg.gamma) if bins else out
+
     def q_values(self, s, g):
         """Q(s, ., g) for a batch (or one) of states and goals (the members' mean)."""
         s, g = np.broadcast_arrays(*np.atleast_2d(s, g))
-        return ensemble_mean([q(self.inputs(s, g)) for q in self.acting()])
+        return ensemble_mean([self.values(q(self.inputs(s, g))) for q in self.acting()])
 
     def policy_values(self, x):
         """For rows x = inputs(s, g): pi_g(s) = argmax_a Q(s, a, g) (the members' mean) and
         V_g(s) = Q(s, pi_g(s), g), with an ensemble the members' lowest."""
-        qs = [q(x) for q in self.acting()]
+        qs = [self.values(q(x)) for q in self.acting()]
         a = np.argmax(ensemble_mean(qs), axis=1)
         return a, lowest(at(q, a) for q in qs)
 
@@ -281,12 +328,18 @@ class Agent:
         clip = np.minimum if cfg.clipped else lambda online, target: target  # Eq. 6; Eq. 5
 
         Q = Outputs(self.Qs, x)
-        pi = np.argmax(ensemble_mean(Q.online), axis=-1)  # pi_g(s) and pi_g(s'), 2B rows
-        a2 = pi[B:] if cfg.clipped else np.argmax(ensemble_mean(Q.target_s2), axis=-1)  # a'
-        y_Q = reward_q + discount * at(clip(Q.s2, Q.target_s2), a2)
-        if self.goal_conditioned and cfg.clip_target:  # V_g(s) = E[gamma^T] lies in [0, gamma]
-            y_Q = np.clip(y_Q, 0.0, cfg.gamma)
-        losses = {"loss_q": Q.loss_grad(a, y_Q)}
+        online, target_s2 = self.values(Q.online), self.values(Q.target_s2)
+        pi = np.argmax(ensemble_mean(online), axis=-1)  # pi_g(s) and pi_g(s'), 2B rows
+        a2 = pi[B:] if cfg.clipped else np.argmax(ensemble_mean(target_s2), axis=-1)  # a'
+        if cfg.distance_bins:  # beyond the paper: y_Q as a distribution of T (SoRB)
+            target = self.distance_target(Q, at(online[:, B:], a2), at(target_s2, a2), a2,
+                                          r_g == 1, batch["terminated"])
+            losses = {"loss_q": Q.cross_entropy_grad(a, target)}
+        else:
+            y_Q = reward_q + discount * at(clip(Q.s2, Q.target_s2), a2)
+            if self.goal_conditioned and cfg.clip_target:  # V_g(s) = E[gamma^T] lies in [0, gamma]
+                y_Q = np.clip(y_Q, 0.0, cfg.gamma)
+            losses = {"loss_q": Q.loss_grad(a, y_Q)}
         if self.goal_conditioned:
             R = Outputs(self.Rs, x)
             y_R = r + discount * at(clip(R.s2, R.target_s2), a2)
@@ -298,6 +351,27 @@ class Agent:
         self.opt.step([self.grad])  # Q and R, every member: one flat array
         polyak(self.target_params, self.params, cfg.tau)
         return losses
+
+    def distance_target(self, Q, value_s2, value_target_s2, a2, reached, terminated):
+        """The distribution y_Q of T (cfg.distance_bins = H; Eq. 6 in distributions): T = 1
+        where s' reached g, never (the last bin) where the episode terminated otherwise,
+        else T' + 1 for the next state's T' ~ p(s', a', g), the last bin keeping its mass;
+        p(s', a', g) from Q or Q', whichever values a' lower (Eq. 6's min; Eq. 5: Q').
+        Its E[gamma^T] is y_Q's gamma r_g + gamma (1 - d) min(Q, Q'), except for the mass
+        that moves from T' = H - 1 into the last bin."""
+        bins, rows = self.cfg.distance_bins, np.arange(len(a2))
+        B = len(a2)
+        online = step_distribution(Q.s2, bins)[:, rows, a2]  # (members, B, H)
+        target = step_distribution(Q.target_s2, bins)[:, rows, a2]
+        if self.cfg.clipped:
+            target = np.where((value_target_s2 <= value_s2)[..., None], target, online)
+        later = np.zeros_like(target)
+        later[..., 1:] = target[..., :-1]
+        later[..., -1] += target[..., -1]
+        ends = np.zeros((B, bins), target.dtype)
+        ends[terminated, -1] = 1.0
+        ends[reached] = np.eye(bins, dtype=target.dtype)[0]  # reached on the terminal step too
+        return np.where((reached | terminated)[:, None], ends, later)
 
     def save(self, path, **arrays):
         """Save Q, Q', R, R' (of every member), the AgentConfig and any arrays (waypoints,
@@ -339,7 +413,8 @@ class Agent:
         try:
             tuples = {k: tuple(saved[k]) for k in ("hidden", "goal_d") if k in saved}  # JSON lists
             cfg = AgentConfig(**{**saved, **tuples, **overrides})
-            agent = cls(Q.sizes[0] // 2, Q.sizes[-1], cfg, np.random.default_rng(0), "R" in items)
+            agent = cls(Q.sizes[0] // 2, Q.sizes[-1] // (cfg.distance_bins or 1), cfg,
+                        np.random.default_rng(0), "R" in items)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{path}: {e}") from None
         missing = [name for name in agent._networks() if not isinstance(items.get(name), MLP)]

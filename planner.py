@@ -145,6 +145,8 @@ def pair_values(agent, S, G, targets=True, chunk_pairs=4096, cutoff=None, memory
         outputs = _forward_rows([net for members in others.values() for net in members], x, usable)
         for name, members in others.items():  # each name's members, in the order given
             part, outputs = outputs[:len(members)], outputs[len(members):]
+            if name == "V_target":  # Q' outputs as values (a distribution's E[gamma^T])
+                part = [agent.values(y) for y in part]
             out[name][lo:hi] = lowest(y[pick, a] for y in part).reshape(hi - lo, m)
     if targets:
         np.clip(out["V_target"], 0.0, gamma, out=out["V_target"])

@@ -79,7 +79,8 @@ class Experiment:
     spread: int = 0              # `planner`'s W by farthest-point sampling from this many states
     critics: int = 1             # `planner`'s ensemble of independent (Q, R) pairs (SoRB: 3)
     batch_size: int = 32         # `planner`'s minibatch per TD update (the paper: 32)
-    clip_target: bool = False    # `planner`'s y_Q clipped to [0, 1] (AgentConfig.clip_target)
+    distance_bins: int = 0       # `planner`'s Q as a distribution over T, H bins (SoRB; 0: scalar)
+    clip_target: bool = False    # `planner`'s y_Q clipped to [0, gamma] (AgentConfig.clip_target)
     act_on_target: bool = False  # `planner`'s pi_g and V_g read from Q' (AgentConfig.act_on_target)
     relative_goals: bool = False  # every UVFA reads (s, g - s): input handling, so both settings
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
@@ -95,6 +96,8 @@ class Experiment:
         if min(self.her_window, self.spread, self.jobs) < 0 or not 0 <= self.random_goals <= 1:
             raise ValueError("--her-window, --spread and --jobs must not be negative, "
                              "--random-goals must lie in [0, 1]")
+        if self.distance_bins == 1 or self.distance_bins < 0:
+            raise ValueError(f"--distance-bins must be 0 or at least 2, got {self.distance_bins}")
         if self.eval_every > self.steps:
             raise ValueError(f"--eval-every ({self.eval_every}) is larger than --steps ({self.steps})")
         if self.exact and ENVS[self.env] != "MountainCar-v0":
@@ -107,7 +110,7 @@ BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper);
 # --relative-goals is input handling and holds for both settings, so it is not among them.
 PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0, critics=1,
-             batch_size=32, clip_target=False, act_on_target=False, planner="paper")
+             batch_size=32, distance_bins=0, clip_target=False, act_on_target=False, planner="paper")
 
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
@@ -301,7 +304,8 @@ def make_config(exp, method):
     return AgentConfig(hidden=tuple(exp.hidden), relative_goals=exp.relative_goals,
                        clipped=method != "planner_noclip", goals=exp.goals, chain=exp.chain,
                        her_window=exp.her_window or None, random_goals=exp.random_goals,
-                       critics=exp.critics, batch_size=exp.batch_size, clip_target=exp.clip_target,
+                       critics=exp.critics, batch_size=exp.batch_size,
+                       distance_bins=exp.distance_bins, clip_target=exp.clip_target,
                        act_on_target=exp.act_on_target)
 
 
@@ -718,8 +722,10 @@ def parse_settings(argv):
                    "pairs, read by their lowest value (the paper: 1)")
     p.add_argument("--batch-size", type=int, help="`planner`'s minibatch per TD update "
                    "(the paper: 32)")
+    p.add_argument("--distance-bins", type=int, help="`planner`'s Q as a distribution over the "
+                   "steps to g in H bins, the last 'H or more' (SoRB; 0: the paper's scalar Q)")
     p.add_argument("--clip-target", action="store_true", default=None,
-                   help="`planner`'s y_Q clipped to V_g's range [0, 1] (beyond the paper)")
+                   help="`planner`'s y_Q clipped to V_g's range [0, gamma] (beyond the paper)")
     p.add_argument("--act-on-target", action="store_true", default=None,
                    help="`planner`'s pi_g and V_g read from the target networks Q' (beyond the paper)")
     p.add_argument("--relative-goals", action="store_true", default=None,

@@ -181,27 +181,32 @@ def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_o
     return out
 
 
-def fd_grad(net32, x, a, y, w):
-    """Central-difference gradient (float64) of mean_i w_i (net(x_i)[a_i] - y_i)^2 w.r.t. the
-    parameters of a float64 clone of net32 (targets y held fixed: a semi-gradient)."""
+def float64_clone(net32):
+    """A float64 copy of a float32 network, for central differences."""
     from mlp import MLP
     net = MLP(net32.sizes, np.random.default_rng(0), dtype=np.float64)
     net.flat[...] = net32.flat
-    rows = np.arange(len(a))
+    return net
 
-    def loss():
-        return np.mean(w * (net(x)[rows, a] - y) ** 2)
 
-    grad, h = np.zeros_like(net.flat), 1e-6
+def central_difference(net, loss, h=1e-6):
+    """The central-difference gradient of loss() w.r.t. the parameters of `net`."""
+    grad = np.zeros_like(net.flat)
     for i in range(net.flat.size):
         old = net.flat[i]
         net.flat[i] = old + h
         up = loss()
         net.flat[i] = old - h
-        down = loss()
+        grad[i] = (up - loss()) / (2 * h)
         net.flat[i] = old
-        grad[i] = (up - down) / (2 * h)
     return grad
+
+
+def fd_grad(net32, x, a, y, w):
+    """Central-difference gradient (float64) of mean_i w_i (net(x_i)[a_i] - y_i)^2 w.r.t. the
+    parameters of a float64 clone of net32 (targets y held fixed: a semi-gradient)."""
+    net, rows = float64_clone(net32), np.arange(len(a))
+    return central_difference(net, lambda: np.mean(w * (net(x)[rows, a] - y) ** 2))
 
 
 @pytest.mark.parametrize("clipped", [True, False])
@@ -877,3 +882,115 @@ def test_knn_density_is_invariant_to_rescaling_by_the_scale(seed, d, k, scale):
     per_component = scale * np.linspace(1, 2, d)
     np.testing.assert_allclose(knn_density(pts * per_component, ref * per_component, k, per_component),
                                knn_density(pts, ref, k, 1.0), rtol=1e-6)
+
+
+# ---- beyond the paper: the distributional critic (AgentConfig.distance_bins, SoRB) --------
+
+def test_distributional_cross_entropy_gradient_is_the_numerical_one():
+    """Outputs.cross_entropy_grad: L = -(1/B) sum_i sum_k t_ik log p_k(s_i, a_i, g_i) with p
+    each action's softmax over its H outputs; its gradient into the online network's
+    parameters is the central-difference gradient of L (targets t held fixed)."""
+    H, rng = 4, np.random.default_rng(3)
+    agent = Agent(STATE_DIM, N_ACTIONS, AgentConfig(hidden=(5,), distance_bins=H), rng)
+    x = rng.normal(size=(2 * B, 2 * STATE_DIM)).astype(np.float32)
+    a = rng.integers(N_ACTIONS, size=B)
+    t = rng.dirichlet(np.ones(H), size=(1, B)).astype(np.float32)
+    loss = gcplan.Outputs(agent.Qs, x).cross_entropy_grad(a, t)
+    net = float64_clone(agent.Q.online)
+
+    def ce():
+        z = net(x[:B]).reshape(B, N_ACTIONS, H)[np.arange(B), a]
+        log_p = z - np.log(np.exp(z).sum(-1, keepdims=True))
+        return -np.sum(t[0] * log_p) / B
+
+    assert loss == pytest.approx(ce(), rel=1e-5)
+    np.testing.assert_allclose(agent.Q.online.grad, central_difference(net, ce), rtol=1e-3, atol=1e-5)
+
+
+@settings(deadline=None, max_examples=40)
+@given(seed=st.integers(0, 2**32 - 1), clipped=st.booleans(), H=st.integers(2, 6))
+def test_distance_target_by_hand(seed, clipped, H):
+    """The distribution y_Q of T: T = 1 where s' reached g (also on a terminal step), the
+    last bin where the episode terminated otherwise, else the distribution at (s', a') one
+    step later, the last bin keeping its mass, read from Q or Q', whichever is lower
+    (Eq. 6; unclipped: Q', Eq. 5). Its E[gamma^T] then is gamma r_g + gamma (1 - d)
+    min(Q, Q') wherever no mass sits in bin H - 1."""
+    agent = make_agent(clipped, seed % 1000, distance_bins=H)
+    batch = make_batch(agent, seed)
+    gamma, rows = agent.cfg.gamma, np.arange(B)
+    x = np.concatenate([np.concatenate([batch["s"], batch["g"]], 1),
+                        np.concatenate([batch["s2"], batch["g"]], 1)])
+    Q = gcplan.Outputs(agent.Qs, x)
+    online, target = (gcplan.step_distribution(y, H)[0] for y in (Q.s2, Q.target_s2))
+    w = gamma ** np.arange(1.0, H + 1)
+    w[-1] = 0
+    v_online, v_target = online @ w, target @ w
+    a2 = np.argmax(v_online, axis=1) if clipped else np.argmax(v_target, axis=1)
+    reached, terminated = batch["r_g"] == 1, batch["terminated"]
+    got = agent.distance_target(Q, v_online[rows, a2][None], v_target[rows, a2][None], a2,
+                                reached, terminated)[0]
+    for i in range(B):
+        if reached[i]:
+            want = np.eye(H)[0]
+        elif terminated[i]:
+            want = np.eye(H)[-1]
+        else:
+            lower = v_target[i, a2[i]] <= v_online[i, a2[i]] or not clipped
+            p = (target if lower else online)[i, a2[i]]
+            want = np.concatenate([[0.0], p[:-1]])
+            want[-1] += p[-1]
+            np.testing.assert_allclose(want @ w, gamma * min(v_online[i, a2[i]], v_target[i, a2[i]])
+                                       if clipped else gamma * v_target[i, a2[i]],
+                                       atol=p[-2] + 1e-6 if H > 1 else 1e-6)
+        np.testing.assert_allclose(got[i], want, rtol=1e-5, atol=1e-7)
+    assert np.allclose(got.sum(-1), 1.0)
+
+
+def test_distributional_critic_learns_e_gamma_to_the_t_and_nothing_for_an_unreachable_goal():
+    """On the 4-state chain of the scalar test (T = 3, 2, 1, 1), Agent.update with H = 6
+    bins learns V_g(s) = E[gamma^T] = gamma^T within 0.01; for a goal off the chain
+    (never reached, r_g = 0 everywhere) the mass moves to the last bin, V_g(s) < 0.01."""
+    gamma = 0.9
+    cfg = AgentConfig(hidden=(32,), gamma=gamma, lr=3e-3, tau=0.05, batch_size=16, distance_bins=6)
+    agent = Agent(1, 2, cfg, np.random.default_rng(0))
+    s = np.tile(np.repeat(np.arange(4.0), 2), 2)[:, None].astype(np.float32)
+    a = np.tile([0, 1], 8)
+    s2 = np.clip(s + np.where(a == 0, -1, 1)[:, None], 0, 3).astype(np.float32)
+    g = np.repeat([3.0, 10.0], 8)[:, None].astype(np.float32)
+    batch = dict(s=s, a=a, r=np.zeros(16, np.float32), r_g=(s2 == g)[:, 0].astype(np.float32),
+                 s2=s2, g=g, terminated=np.zeros(16, bool))
+    for _ in range(3000):
+        agent.update(batch)
+    _, V = agent.policy_values(agent.inputs(s[::2], g[::2]))
+    np.testing.assert_allclose(V[:4], gamma ** np.array([3.0, 2.0, 1.0, 1.0]), atol=0.01)
+    assert np.all(V[4:] < 0.01)
+
+
+def test_a_distributional_agent_plans_saves_and_loads(tmp_path):
+    """Everything that reads Q reads its values: pair_values' V and V' are E[gamma^T] of the
+    online and target distributions, and a saved agent loads with its distribution head."""
+    H, rng = 5, np.random.default_rng(0)
+    agent = Agent(STATE_DIM, N_ACTIONS, AgentConfig(hidden=(8,), distance_bins=H), rng)
+    agent.Q.target.flat += rng.normal(0, 0.3, agent.Q.target.flat.size).astype(np.float32)
+    S = rng.normal(size=(6, STATE_DIM)).astype(np.float32)
+    pv = planner.pair_values(agent, S, S)
+    x = agent.inputs(np.repeat(S, 6, axis=0), np.tile(S, (6, 1)))
+    w = agent.cfg.gamma ** np.arange(1.0, H + 1)
+    w[-1] = 0
+    for net, key in ((agent.Q.online, "V"), (agent.Q.target, "V_target")):
+        values = gcplan.step_distribution(net(x).astype(np.float64), H) @ w
+        np.testing.assert_allclose(pv[key].ravel(), values[np.arange(36), pv["a"].ravel()], rtol=1e-5)
+    assert np.array_equal(pv["a"].ravel(), np.argmax(agent.values(agent.Q.online(x)), axis=1))
+    agent.save(tmp_path / "agent.npz")
+    loaded, _ = Agent.load(tmp_path / "agent.npz")
+    assert (loaded.n_actions, loaded.cfg.distance_bins) == (N_ACTIONS, H)
+    np.testing.assert_array_equal(loaded.q_values(S, S[::-1]), agent.q_values(S, S[::-1]))
+
+
+def test_distance_bins_refuse_the_baseline_and_bad_counts():
+    with pytest.raises(ValueError, match="distance_bins is for goal reaching"):
+        Agent(STATE_DIM, N_ACTIONS, AgentConfig(distance_bins=4), np.random.default_rng(0),
+              goal_conditioned=False)
+    for bad in (1, -2, 2.5, True):
+        with pytest.raises(ValueError, match="distance_bins must be 0 or an integer >= 2"):
+            AgentConfig(distance_bins=bad)

@@ -23,22 +23,22 @@ asserts two bounds on goals drawn as in training:
   gamma^d - gamma^(d+1) = gamma^d (1 - gamma) <= 1 - gamma is what one step changes V*;
 * greedy pi_g collects >= 90% of the optimal goal-conditioned return E[gamma^T].
 
-The 7 x 7 grid meets both. Two tests are strict expected failures, weaknesses of the
-learner that these tasks expose (their reasons give the measured numbers): on the point
-mass neither bound holds after 20k steps (greedy pi_g on the online Q is trapped by
-`stay`, whose margin below the best action, gamma^d (1 - gamma), is smaller than Q's
-jitter between updates), and on an 11 x 11 grid Q diverges, V_g leaving its range [0, 1].
-Should the learner be fixed, they pass and, being strict, fail until the mark is removed.
+The 7 x 7 grid meets both, and on an 11 x 11 grid V_g stays in its range. On the point
+mass neither bound holds after 20k steps, a strict expected failure, a weakness of the
+learner that the task exposes (its reason gives the measured numbers); should the learner
+be fixed, it passes and, being strict, fails until the mark is removed. Until the goal
+reward counted gamma r_g (`Agent.update`: Q learned E[gamma^(T-1)], above V_g's range),
+Q also diverged on the 11 x 11 grid (mean V_g(s_0) 1.12 at 10k steps, seed 0).
 Two options beyond the paper, off by default (`AgentConfig.clip_target`, y_Q clipped to
-[0, 1] as HER clips its targets; `act_on_target`, pi_g and V_g read from the targets Q'),
-together meet both bounds on the 11 x 11 grid (the last test); on the point mass they
-reach 0.87 of the optimum (seed 0) with a V error of 0.021, still short of both bounds.
+[0, gamma] as HER clips its targets; `act_on_target`, pi_g and V_g read from the targets
+Q'), together meet both bounds on the 11 x 11 grid (the last test).
 
 The learner tests are marked `learner` and left out of the suite (`pytest -m learner`
 runs them, about 30 s of CPU): training goes another way on another BLAS kernel, and
-the grid test's bound sits at the learner's noise floor (seeds 0, 1, 2 and 5 of 0-5
-meet both bounds on this machine's kernel), so its outcome is not the same on every
-kernel. The tests of the exact references run in the suite.
+the grid test's bound sat at the learner's noise floor before the gamma r_g fix (seeds
+0, 1, 2 and 5 of 0-5 met both bounds on this machine's kernel; after it, V error 0.0034 /
+0.0053 / 0.0044 on seeds 0-2, share 1.00 / 0.94 / 1.00), so its outcome is not the same on
+every kernel. The tests of the exact references run in the suite.
 """
 import os
 import sys
@@ -372,10 +372,11 @@ POINT_STEPS = 20_000
 
 @pytest.mark.learner
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "a weakness of the learner, not of the test: after 20k steps (seed 0) greedy pi_g on the "
-    "online Q collects 0.11 of the optimum, trapped by `stay`: from update to update its margin "
-    "Q(s, a*, g) - Q(s, stay, g) moves by 0.006 (std) against a true gap gamma^d (1 - gamma) of "
-    "0.0096 (greedy on the target Q': 0.89); mean |V_g - V*_g| = 0.017 on reachable goals"))
+    "a weakness of the learner, not of the test: after 20k steps (seed 0) greedy pi_g collects "
+    "0.81 of the optimum, mean |V_g - V*_g| = 0.020 on reachable goals (seeds 1, 2: 0.70, 0.87). "
+    "Before the goal reward counted gamma r_g: 0.11, greedy pi_g trapped by `stay`, whose margin "
+    "gamma^d (1 - gamma) = 0.0096 below the best action is of the size of Q's jitter between "
+    "updates (0.006)"))
 @pytest.mark.parametrize("seed", [0])
 def test_learner_reaches_point_mass_goals_optimally(seed):
     """On the point mass, after POINT_STEPS steps of Algorithm 1 with the paper's local
@@ -390,11 +391,6 @@ def test_learner_reaches_point_mass_goals_optimally(seed):
 
 
 @pytest.mark.learner
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "a weakness of the learner, not of the test: the TD target r_g + gamma (1 - d) min(Q, Q') "
-    "is not kept in V_g's range [0, 1], and on the 11 x 11 grid (seed 0) Q diverges: mean "
-    "V_g(s_0) 1.12 at 10k steps, 1.80 at 20k (max 6.2); with the bootstrap clipped to [0, 1] "
-    "0.98 at both"))
 def test_learner_values_stay_in_their_range_on_a_larger_grid(monkeypatch):
     """V_g(s) = E[gamma^T] <= gamma for every s and g (T >= 1), so the mean of the learned
     V_g(s_0) over any pairs cannot exceed gamma: checked on the 11 x 11 grid (time limit 30,
@@ -411,9 +407,9 @@ def test_learner_values_stay_in_their_range_on_a_larger_grid(monkeypatch):
 @pytest.mark.learner
 def test_learner_with_both_options_reaches_larger_grid_goals_optimally(monkeypatch):
     """The learner's two options beyond the paper (AgentConfig.clip_target: y_Q clipped to
-    [0, 1]; act_on_target: pi_g and V_g read from Q') on the 11 x 11 grid where the default
-    diverges, after 20k steps: both of the bounds of the 7 x 7 test. (Seeds 0-3 chose the
-    options; measured: V error 0.0074, share 1.00.)"""
+    [0, gamma]; act_on_target: pi_g and V_g read from Q') on the 11 x 11 grid, after 20k
+    steps: both of the bounds of the 7 x 7 test. (Seeds 0-3 chose the options, when the
+    default diverged there; measured before the gamma r_g fix: V error 0.0074, share 1.00.)"""
     grid = GridWorld(n=11, time_limit=30)
     monkeypatch.setattr(gcplan, "sample_goal", cell_goal(grid.half))
     cfg = AgentConfig(hidden=HIDDEN, clip_target=True, act_on_target=True)

@@ -200,9 +200,10 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
 @pytest.mark.parametrize("flags, field, value, paper", [
     (["--clip-target"], "clip_target", True, False),
     (["--act-on-target"], "act_on_target", True, False),
-    (["--batch-size", "128"], "batch_size", 128, 32)])
+    (["--batch-size", "128"], "batch_size", 128, 32),
+    (["--distance-bins", "40"], "distance_bins", 40, 0)])
 def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, paper):
-    """--clip-target, --act-on-target and --batch-size: beyond the paper, so the paper's
+    """--clip-target, --act-on-target, --batch-size and --distance-bins: beyond the paper, so the paper's
     setting is trained beside; only `planner`'s AgentConfig has them, the paper's and
     DQN's keep the paper's value."""
     s, _, _ = run.parse_settings(["cartpole", *flags, "--out", str(tmp_path / "run")])
@@ -238,6 +239,7 @@ def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
     (["cartpole", "--steps", "ten"], "invalid int value"),
     (["cartpole", "--critics", "0"], "--critics must be positive, got 0"),
     (["cartpole", "--batch-size", "0"], "--batch-size must be positive, got 0"),
+    (["cartpole", "--distance-bins", "1"], "--distance-bins must be 0 or at least 2, got 1"),
     (["cartpole", "--out", "/proc/not-here"], "is not writable"),
 ])
 def test_bad_input_is_a_one_line_error(args, message):
