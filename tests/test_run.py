@@ -339,13 +339,34 @@ def test_the_jobs_rows_merge_into_metrics_csv_leaving_out_a_cut_line(tmp_path):
         [100, 200], [10.0, 20.0])
 
 
+_STARTED = []  # the long runs a test started, killed with their workers if it failed
+
+
+@pytest.fixture(autouse=True)
+def _end_started_runs():
+    """A failed test (e.g. a timeout) leaves no long run behind training on the cores."""
+    yield
+    while _STARTED:
+        proc = _STARTED.pop()
+        if proc.poll() is not None:  # ended (its workers end with it): its pid may be reused
+            continue
+        for pid in _descendants(proc.pid) + [proc.pid]:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        proc.wait()
+
+
 def _start(out, *args):
     """A long run in a real process, started as a shell would start it in the background
     (ignoring SIGINT), which Ctrl-C must still interrupt."""
-    return subprocess.Popen([sys.executable, os.path.join(ROOT, "run.py"), "cartpole", "--quick",
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "run.py"), "cartpole", "--quick",
                              "--steps", "100000", "--out", str(out), *args],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    _STARTED.append(proc)
+    return proc
 
 
 def _wait_for(path, lines=1):
