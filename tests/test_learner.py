@@ -31,7 +31,9 @@ reward counted gamma r_g (`Agent.update`: Q learned E[gamma^(T-1)], above V_g's 
 Q also diverged on the 11 x 11 grid (mean V_g(s_0) 1.12 at 10k steps, seed 0).
 Two options beyond the paper, off by default (`AgentConfig.clip_target`, y_Q clipped to
 [0, gamma] as HER clips its targets; `act_on_target`, pi_g and V_g read from the targets
-Q'), together meet both bounds on the 11 x 11 grid (the last test).
+Q'), together meet both bounds on the 11 x 11 grid (the last test). SoRB's distributional
+critic (`AgentConfig.distance_bins`) meets the return bound on the point mass, not the V
+bound (a strict expected failure).
 
 The learner tests are marked `learner` and left out of the suite (`pytest -m learner`
 runs them, about 30 s of CPU): training goes another way on another BLAS kernel, and
@@ -388,6 +390,21 @@ def test_learner_reaches_point_mass_goals_optimally(seed):
     assert 0.5 < got["reachable"] < 1.0
     assert got["v_error"] <= V_ERROR, got
     assert got["share"] >= RETURN_SHARE, got
+
+
+@pytest.mark.learner
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+    "half met: after 20k steps (seed 0) greedy pi_g collects 0.98 of the optimum (the scalar "
+    "Q: 0.81), but mean |V_g - V*_g| = 0.015 on reachable goals, above one step of distance"))
+def test_distributional_learner_reaches_point_mass_goals_optimally():
+    """The distributional critic beyond the paper (AgentConfig.distance_bins = 50, above the
+    point mass's largest d* of 40) on the point mass: the bounds of the scalar test."""
+    env = PointMass()
+    cfg = AgentConfig(hidden=HIDDEN, distance_bins=50)
+    agent = train(env, POINT_DELTA, POINT_STEPS, 0, cfg=cfg)
+    got = learner_against_optimum(env, agent, POINT_DELTA, point_values, 1000)
+    assert got["share"] >= RETURN_SHARE, got
+    assert got["v_error"] <= V_ERROR, got
 
 
 @pytest.mark.learner
