@@ -358,13 +358,20 @@ def _end_started_runs():
         proc.wait()
 
 
+def _as_a_shell_starts_it():
+    """A background job of an interactive shell: SIGINT ignored, SIGHUP as by default
+    (even when the tests themselves run under nohup, which a run then rightly obeys)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+
+
 def _start(out, *args):
     """A long run in a real process, started as a shell would start it in the background
     (ignoring SIGINT), which Ctrl-C must still interrupt."""
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "run.py"), "cartpole", "--quick",
                              "--steps", "100000", "--out", str(out), *args],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+                            preexec_fn=_as_a_shell_starts_it)
     _STARTED.append(proc)
     return proc
 
