@@ -75,6 +75,9 @@ class AgentConfig:
             (isinstance(self.distance_bins, int) and not isinstance(self.distance_bins, bool)
              and (self.distance_bins == 0 or self.distance_bins >= 2),
              f"distance_bins must be 0 or an integer >= 2, got {self.distance_bins!r}"),
+            (not (self.distance_bins and self.clip_target),
+             "clip_target clips a scalar y_Q; with distance_bins y_Q is a distribution, whose "
+             "value lies in [0, gamma] already"),
         ]
         for ok, message in checks:
             if not ok:

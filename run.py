@@ -98,6 +98,9 @@ class Experiment:
                              "--random-goals must lie in [0, 1]")
         if self.distance_bins == 1 or self.distance_bins < 0:
             raise ValueError(f"--distance-bins must be 0 or at least 2, got {self.distance_bins}")
+        if self.distance_bins and self.clip_target:
+            raise ValueError("--clip-target clips a scalar y_Q: with --distance-bins y_Q is a "
+                             "distribution, whose value lies in [0, gamma] already")
         if self.eval_every > self.steps:
             raise ValueError(f"--eval-every ({self.eval_every}) is larger than --steps ({self.steps})")
         if self.exact and ENVS[self.env] != "MountainCar-v0":

@@ -987,10 +987,12 @@ def test_a_distributional_agent_plans_saves_and_loads(tmp_path):
     np.testing.assert_array_equal(loaded.q_values(S, S[::-1]), agent.q_values(S, S[::-1]))
 
 
-def test_distance_bins_refuse_the_baseline_and_bad_counts():
+def test_distance_bins_refuse_the_baseline_bad_counts_and_a_clipped_target():
     with pytest.raises(ValueError, match="distance_bins is for goal reaching"):
         Agent(STATE_DIM, N_ACTIONS, AgentConfig(distance_bins=4), np.random.default_rng(0),
               goal_conditioned=False)
     for bad in (1, -2, 2.5, True):
         with pytest.raises(ValueError, match="distance_bins must be 0 or an integer >= 2"):
             AgentConfig(distance_bins=bad)
+    with pytest.raises(ValueError, match="clip_target clips a scalar y_Q"):
+        AgentConfig(distance_bins=4, clip_target=True)

@@ -240,6 +240,7 @@ def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
     (["cartpole", "--critics", "0"], "--critics must be positive, got 0"),
     (["cartpole", "--batch-size", "0"], "--batch-size must be positive, got 0"),
     (["cartpole", "--distance-bins", "1"], "--distance-bins must be 0 or at least 2, got 1"),
+    (["cartpole", "--distance-bins", "40", "--clip-target"], "--clip-target clips a scalar y_Q"),
     (["cartpole", "--out", "/proc/not-here"], "is not writable"),
 ])
 def test_bad_input_is_a_one_line_error(args, message):
