@@ -165,13 +165,18 @@ def at(values, actions):
     return values[..., np.arange(len(actions)), actions]
 
 
-def step_distribution(logits, bins):
-    """Distributional Q (AgentConfig.distance_bins = H): p_k(s, a, g) for T = k steps to g,
-    k = 1..H, the last bin holding "H or more, or never"; each action's softmax over its
-    H outputs: (..., n_actions * H) -> (..., n_actions, H)."""
+def step_log_distribution(logits, bins):
+    """Distributional Q (AgentConfig.distance_bins = H): log p_k(s, a, g) for T = k steps
+    to g, k = 1..H, the last bin holding "H or more, or never"; each action's log-softmax
+    over its H outputs: (..., n_actions * H) -> (..., n_actions, H)."""
     z = logits.reshape(*logits.shape[:-1], -1, bins)
-    p = np.exp(z - z.max(-1, keepdims=True))
-    return p / p.sum(-1, keepdims=True)
+    z = z - z.max(-1, keepdims=True)
+    return z - np.log(np.exp(z).sum(-1, keepdims=True))
+
+
+def step_distribution(logits, bins):
+    """p_k(s, a, g) = exp(`step_log_distribution`): (..., n_actions * H) -> (..., n_actions, H)."""
+    return np.exp(step_log_distribution(logits, bins))
 
 
 def step_weights(bins, gamma):
@@ -211,11 +216,8 @@ class Outputs:
         """Distributional Q (AgentConfig.distance_bins): L = -(1/B) sum_i sum_k t_ik log
         p_k(s_i, a_i, g_i) of each member against the target distributions t (members, B,
         H), and its gradient (p - t) / B on the logits of a_i; returns the members' mean L."""
-        B, rows = len(a), np.arange(len(a))
-        members, H = target.shape[0], target.shape[-1]
-        logits = self.s.reshape(members, B, -1, H)[:, rows, a]  # (members, B, H)
-        log_p = logits - logits.max(-1, keepdims=True)
-        log_p -= np.log(np.exp(log_p).sum(-1, keepdims=True))
+        B, rows, H = len(a), np.arange(len(a)), target.shape[-1]
+        log_p = step_log_distribution(self.s, H)[:, rows, a]  # (members, B, H)
         dy = np.zeros(self.s.shape[:2] + (self.s.shape[-1] // H, H), self.s.dtype)
         dy[:, rows, a] = (np.exp(log_p) - target) / B
         for net, cache, dy_k in zip(self.members, self.caches, dy):

@@ -249,17 +249,25 @@ def test_the_learned_goal_value_is_e_gamma_to_the_t(clipped):
     as printed would learn gamma^(T-1), 0.07-0.1 higher at gamma = 0.9."""
     gamma = 0.9
     cfg = AgentConfig(hidden=(32,), gamma=gamma, lr=3e-3, tau=0.05, batch_size=8, clipped=clipped)
-    agent = Agent(1, 2, cfg, np.random.default_rng(0))
-    s = np.repeat(np.arange(4.0), 2)[:, None].astype(np.float32)
-    a = np.tile([0, 1], 4)
-    s2 = np.clip(s + np.where(a == 0, -1, 1)[:, None], 0, 3).astype(np.float32)
-    g = np.full_like(s, 3.0)
-    batch = dict(s=s, a=a, r=np.zeros(8, np.float32), r_g=(s2[:, 0] == 3).astype(np.float32),
-                 s2=s2, g=g, terminated=np.zeros(8, bool))
-    for _ in range(3000):
-        agent.update(batch)
-    _, V = agent.policy_values(agent.inputs(s[::2], g[::2]))
+    V = chain_values(cfg, goals=[3.0])
     np.testing.assert_allclose(V, gamma ** np.array([3.0, 2.0, 1.0, 1.0]), atol=0.01)
+
+
+def chain_values(cfg, goals, updates=3000):
+    """A fresh Agent(cfg) updated `updates` times on every transition of the 4-state chain
+    s' = clip(s +- 1, 0, 3) towards each goal of `goals`, one full batch (8 rows a goal);
+    returns V_g(s) for s = 0..3 and each goal in turn."""
+    agent = Agent(1, 2, cfg, np.random.default_rng(0))
+    n = 8 * len(goals)
+    s = np.tile(np.repeat(np.arange(4.0), 2), len(goals))[:, None].astype(np.float32)
+    a = np.tile([0, 1], 4 * len(goals))
+    s2 = np.clip(s + np.where(a == 0, -1, 1)[:, None], 0, 3).astype(np.float32)
+    g = np.repeat(np.asarray(goals, np.float32), 8)[:, None]
+    batch = dict(s=s, a=a, r=np.zeros(n, np.float32), r_g=(s2 == g)[:, 0].astype(np.float32),
+                 s2=s2, g=g, terminated=np.zeros(n, bool))
+    for _ in range(updates):
+        agent.update(batch)
+    return agent.policy_values(agent.inputs(s[::2], g[::2]))[1]
 
 
 @settings(deadline=None, max_examples=60)
@@ -952,16 +960,7 @@ def test_distributional_critic_learns_e_gamma_to_the_t_and_nothing_for_an_unreac
     (never reached, r_g = 0 everywhere) the mass moves to the last bin, V_g(s) < 0.01."""
     gamma = 0.9
     cfg = AgentConfig(hidden=(32,), gamma=gamma, lr=3e-3, tau=0.05, batch_size=16, distance_bins=6)
-    agent = Agent(1, 2, cfg, np.random.default_rng(0))
-    s = np.tile(np.repeat(np.arange(4.0), 2), 2)[:, None].astype(np.float32)
-    a = np.tile([0, 1], 8)
-    s2 = np.clip(s + np.where(a == 0, -1, 1)[:, None], 0, 3).astype(np.float32)
-    g = np.repeat([3.0, 10.0], 8)[:, None].astype(np.float32)
-    batch = dict(s=s, a=a, r=np.zeros(16, np.float32), r_g=(s2 == g)[:, 0].astype(np.float32),
-                 s2=s2, g=g, terminated=np.zeros(16, bool))
-    for _ in range(3000):
-        agent.update(batch)
-    _, V = agent.policy_values(agent.inputs(s[::2], g[::2]))
+    V = chain_values(cfg, goals=[3.0, 10.0])
     np.testing.assert_allclose(V[:4], gamma ** np.array([3.0, 2.0, 1.0, 1.0]), atol=0.01)
     assert np.all(V[4:] < 0.01)
 
