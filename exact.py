@@ -298,9 +298,17 @@ class DiagnosticPlanner(Planner):
         super().__init__(agent, waypoints, reward_range, plan, preplanned=preplanned)
 
     def pairs(self, S, targets):
+        """The pair values of S against W: exact (`table_pair_values`), or learned with a
+        terminal row (a flag waypoint) absorbing, V = R = 0 as in `table_pair_values`
+        (Lemma 1, nothing after termination), so that the learned DP values the flag at 0."""
         if self.exact_values:
             return table_pair_values(self.grid, self.tables, S, self.gamma)
-        return super().pairs(S, targets)
+        pv = super().pairs(S, targets)
+        end = is_terminal(S, self.grid.env)
+        for k in ("V", "R", "V_target", "R_target"):
+            if k in pv:
+                pv[k][end] = 0.0
+        return pv
 
     def _solve(self, pv):
         """The pre-plan, and its selection j*(w) for every waypoint: the plan from w."""
@@ -351,11 +359,15 @@ def plan_value(planner, s, exact_pv_W, exact_pv_s):
 
 VARIANTS = {  # name: (values exact, actions exact, flag waypoints in W)
     "a": (False, False, False),       # the planner: learned values, learned pi_g
+    "a_flag": (False, False, True),   # the same with the flag in W: (b)'s W, learned values
     "b": (True, False, True),         # exact values, learned pi_g
     "c": (False, True, False),        # learned values, the exact controller
+    "c_flag": (False, True, True),    # the same with the flag in W: (d)'s W, learned values
     "d": (True, True, True),          # both exact: the ceiling of planning with this W
     "d_noflag": (True, True, False),  # the same without the flag in W: is there a path?
 }
+# Without the flag in W no plan ends the episode, so every plan is worth -1 / (1 - gamma)
+# exactly: (a) against (b) compares two W's; (a_flag) against (b) compares the values.
 
 
 def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, delta, rng,
@@ -383,8 +395,8 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
         exact_pv = {k: x[:m, :m] for k, x in exact_WF.items()}
         if exact_values:
             variant_plan, pre = replace(plan, bounds=False), exact_pv  # R* lies within the bounds
-        else:
-            variant_plan, pre = plan, preplanned
+        else:  # the run's pre-plan is W's; with the flag, W + F is pre-planned here
+            variant_plan, pre = plan, None if with_flags else preplanned
         planner = DiagnosticPlanner(agent, WF[:m], reward_range, variant_plan, pre, grid,
                                     tables[:m], delta, exact_values, exact_actions)
         runs, stats = [], []

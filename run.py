@@ -485,8 +485,10 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
      [(m, "train_terminations", LABELS[m]) for m in LABELS]),
     ("decomposition.png", "Which part of the planner fails (--exact)", "undiscounted external return",
      [(m, f"dec_{v}_return", f"({v}) {label}") for m in ("planner", "planner_paper") for v, label in (
-         ("a", "learned values, learned pi_g"), ("b", "exact values + flag, learned pi_g"),
-         ("c", "learned values, exact controller"), ("d", "exact values + flag, exact controller"),
+         ("a", "learned values, learned pi_g"), ("a_flag", "learned values + flag, learned pi_g"),
+         ("b", "exact values + flag, learned pi_g"), ("c", "learned values, exact controller"),
+         ("c_flag", "learned values + flag, exact controller"),
+         ("d", "exact values + flag, exact controller"),
          ("d_noflag", "exact, exact, no flag in W"))]
      + [("planner", "exact_optimal_return", "optimal (grid)")]),
     ("ablation_return.png", "Planner variants on the same agents (--ablation)",

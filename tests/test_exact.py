@@ -391,6 +391,47 @@ def test_the_decomposition_with_both_parts_learned_is_the_planner(env, grid, del
     assert diag.segments == diag.switches + 1 >= 1
 
 
+def test_learned_values_with_the_flag_in_w_value_it_at_zero(env, grid, delta, waypoints):
+    """Variants "a_flag", "c_flag": with learned values a flag waypoint's row is absorbing,
+    V = R = 0 for the networks and their targets (Lemma 1: nothing after termination), so
+    the DP values it at exactly 0; a non-terminal state's pairs are the planner's own."""
+    agent = small_agent()
+    end = exact.is_terminal(waypoints, env)
+    assert end.sum() >= 4
+    diag = exact.DiagnosticPlanner(agent, waypoints, (-1.0, -1.0), DEFAULT_PLAN, None, grid,
+                                   exact.distances(grid, waypoints, delta), delta)
+    plain = planner.Planner(agent, waypoints, (-1.0, -1.0), DEFAULT_PLAN)
+    assert np.all(diag.v[end] == 0) and not np.all(plain.v[end] == 0)
+    rows = diag.pairs(waypoints, True)
+    assert all(np.all(rows[k][end] == 0) for k in ("V", "R", "V_target", "R_target"))
+    s = np.asarray(env.reset(seed=1)[0], np.float32)[None]
+    got, want = diag.pairs(s, True), plain.pairs(s, True)
+    assert got.keys() == want.keys()
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k])
+
+
+def test_the_decomposition_measures_every_variant_and_its_a_is_the_planner(env, delta, waypoints):
+    """`decomposition` reports every variant of VARIANTS; its (a) is the run's planner on
+    the same W and start states (run.plan_evaluate's return and V(s0)); and a W without
+    the flag holds no plan that ends the episode, so the exact value of (a)'s and of
+    (d_noflag)'s plan is -1 / (1 - gamma) exactly."""
+    import run
+    agent, W = small_agent(), waypoints[~exact.is_terminal(waypoints, env)]
+    pre = planner.pair_values(agent, W, W, targets=True, cutoff=GAMMA ** 20)
+    seeds, reward_range = [1, 2], (-1.0, -1.0)
+    out = exact.decomposition(agent, DEFAULT_PLAN, W, reward_range, pre, env, seeds, delta,
+                              np.random.default_rng(0), flags=3)
+    for name in exact.VARIANTS:
+        assert {f"dec_{name}_{m}" for m in ("return", "value_true", "value_est", "plan_exact",
+                                            "switches", "segments_reached")} <= out.keys()
+    ref = run.plan_evaluate(agent, DEFAULT_PLAN, W, reward_range, pre, env, seeds, delta)
+    assert out["dec_a_return"] == ref["external_return"]
+    assert out["dec_a_value_est"] == pytest.approx(ref["ext_value_est"], rel=1e-6)
+    for name in ("a", "d_noflag"):
+        assert out[f"dec_{name}_plan_exact"] == pytest.approx(-1 / (1 - GAMMA), abs=1e-3)
+
+
 def test_the_exact_planners_estimate_is_the_exact_value_of_its_plan(env, grid, delta, waypoints):
     """With exact values (variants "b", "d"), V(s0) is a backup of the exact DP, so it is
     the exact value of the plan chosen at s0 (`plan_value`, Lemma 1 by a linear solve),
