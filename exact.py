@@ -292,18 +292,27 @@ class DiagnosticPlanner(Planner):
     `tables`: D_g (`distances`) of every waypoint, in the order of `waypoints`."""
 
     def __init__(self, agent, waypoints, reward_range, plan, preplanned, grid, tables, delta,
-                 exact_values=False, exact_actions=False):
+                 exact_values=False, exact_actions=False, reward_from_values=False):
         self.grid, self.tables, self.delta = grid, tables, delta
         self.exact_values, self.exact_actions = exact_values, exact_actions
+        if reward_from_values and reward_range[0] != reward_range[1]:
+            raise ValueError(f"R from V needs one reward per step, got the range {reward_range}")
+        self.reward = reward_range[0] if reward_from_values else None
         super().__init__(agent, waypoints, reward_range, plan, preplanned=preplanned)
 
     def pairs(self, S, targets):
         """The pair values of S against W: exact (`table_pair_values`), or learned with a
         terminal row (a flag waypoint) absorbing, V = R = 0 as in `table_pair_values`
-        (Lemma 1, nothing after termination), so that the learned DP values the flag at 0."""
+        (Lemma 1, nothing after termination), so that the learned DP values the flag at 0.
+        `reward_from_values`: R = r (1 - V) / (1 - gamma) instead of the R-network, the
+        return of a segment that does not terminate on its way (R*, with the flag in W)."""
         if self.exact_values:
             return table_pair_values(self.grid, self.tables, S, self.gamma)
         pv = super().pairs(S, targets)
+        if self.reward is not None:
+            for r, v in (("R", "V"), ("R_target", "V_target")):
+                if r in pv:
+                    pv[r] = (self.reward * (1 - pv[v]) / (1 - self.gamma)).astype(np.float32)
         end = is_terminal(S, self.grid.env)
         for k in ("V", "R", "V_target", "R_target"):
             if k in pv:
@@ -357,14 +366,15 @@ def plan_value(planner, s, exact_pv_W, exact_pv_s):
     return float(exact_pv_s["R"][0, j0] + exact_pv_s["V"][0, j0] * u[j0])
 
 
-VARIANTS = {  # name: (values exact, actions exact, flag waypoints in W)
-    "a": (False, False, False),       # the planner: learned values, learned pi_g
-    "a_flag": (False, False, True),   # the same with the flag in W: (b)'s W, learned values
-    "b": (True, False, True),         # exact values, learned pi_g
-    "c": (False, True, False),        # learned values, the exact controller
-    "c_flag": (False, True, True),    # the same with the flag in W: (d)'s W, learned values
-    "d": (True, True, True),          # both exact: the ceiling of planning with this W
-    "d_noflag": (True, True, False),  # the same without the flag in W: is there a path?
+VARIANTS = {  # name: (values exact, actions exact, flag waypoints in W, R from V)
+    "a": (False, False, False, False),       # the planner: learned values, learned pi_g
+    "a_flag": (False, False, True, False),   # the same with the flag in W: (b)'s W
+    "a_flag_rv": (False, False, True, True),  # and R from the learned V: is R the fault?
+    "b": (True, False, True, False),         # exact values, learned pi_g
+    "c": (False, True, False, False),        # learned values, the exact controller
+    "c_flag": (False, True, True, False),    # the same with the flag in W: (d)'s W
+    "d": (True, True, True, False),          # both exact: the ceiling of planning with this W
+    "d_noflag": (True, True, False, False),  # the same without the flag in W: is there a path?
 }
 # Without the flag in W no plan ends the episode, so every plan is worth -1 / (1 - gamma)
 # exactly: (a) against (b) compares two W's; (a_flag) against (b) compares the values.
@@ -390,7 +400,7 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
         starts.append(np.array(env.unwrapped.state, np.float64))
     flag = flag_error(grid, np.array(starts), agent.cfg.gamma)
     out = {"exact_optimal_return": flag["optimal_mean"], "exact_controller_return": flag["realised_mean"]}
-    for name, (exact_values, exact_actions, with_flags) in VARIANTS.items():
+    for name, (exact_values, exact_actions, with_flags, reward_from_values) in VARIANTS.items():
         m = len(WF) if with_flags else n
         exact_pv = {k: x[:m, :m] for k, x in exact_WF.items()}
         if exact_values:
@@ -398,7 +408,8 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
         else:  # the run's pre-plan is W's; with the flag, W + F is pre-planned here
             variant_plan, pre = plan, None if with_flags else preplanned
         planner = DiagnosticPlanner(agent, WF[:m], reward_range, variant_plan, pre, grid,
-                                    tables[:m], delta, exact_values, exact_actions)
+                                    tables[:m], delta, exact_values, exact_actions,
+                                    reward_from_values)
         runs, stats = [], []
         for seed in seeds:
             s = env.reset(seed=seed)[0]

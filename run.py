@@ -486,6 +486,7 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
     ("decomposition.png", "Which part of the planner fails (--exact)", "undiscounted external return",
      [(m, f"dec_{v}_return", f"({v}) {label}") for m in ("planner", "planner_paper") for v, label in (
          ("a", "learned values, learned pi_g"), ("a_flag", "learned values + flag, learned pi_g"),
+         ("a_flag_rv", "learned V + flag, R from V, learned pi_g"),
          ("b", "exact values + flag, learned pi_g"), ("c", "learned values, exact controller"),
          ("c_flag", "learned values + flag, exact controller"),
          ("d", "exact values + flag, exact controller"),

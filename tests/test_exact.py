@@ -411,6 +411,29 @@ def test_learned_values_with_the_flag_in_w_value_it_at_zero(env, grid, delta, wa
         np.testing.assert_array_equal(got[k], want[k])
 
 
+def test_reward_from_values_is_the_return_of_a_segment_that_does_not_terminate(env, grid, delta,
+                                                                               waypoints):
+    """Variant "a_flag_rv": R = r (1 - V) / (1 - gamma) (and R' from V') in place of the
+    R-network, with V the networks' own; on exact values that R is R* wherever the segment
+    does not end the episode; a reward range with more than one reward is refused."""
+    agent, tables = small_agent(), exact.distances(grid, waypoints, delta)
+    diag = exact.DiagnosticPlanner(agent, waypoints, (-1.0, -1.0), DEFAULT_PLAN, None, grid,
+                                   tables, delta, reward_from_values=True)
+    plain = planner.Planner(agent, waypoints, (-1.0, -1.0), DEFAULT_PLAN)
+    s = np.asarray(env.reset(seed=1)[0], np.float32)[None]
+    got, want = diag.pairs(s, True), plain.pairs(s, True)
+    for k in ("a", "V", "V_target"):
+        np.testing.assert_array_equal(got[k], want[k])
+    np.testing.assert_allclose(got["R"], -(1 - want["V"]) / (1 - GAMMA), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(got["R_target"], -(1 - want["V_target"]) / (1 - GAMMA), rtol=1e-5,
+                               atol=1e-4)
+    star = exact.table_pair_values(grid, tables, s, GAMMA)
+    np.testing.assert_allclose(star["R"], -(1 - star["V"]) / (1 - GAMMA), rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="one reward per step"):
+        exact.DiagnosticPlanner(agent, waypoints, (-1.0, 0.0), DEFAULT_PLAN, None, grid, tables,
+                                delta, reward_from_values=True)
+
+
 def test_the_decomposition_measures_every_variant_and_its_a_is_the_planner(env, delta, waypoints):
     """`decomposition` reports every variant of VARIANTS; its (a) is the run's planner on
     the same W and start states (run.plan_evaluate's return and V(s0)); and a W without
