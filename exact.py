@@ -25,7 +25,7 @@ from dataclasses import replace
 import numpy as np
 
 from gcplan import reached, sample_goal
-from planner import Planner, backups, plan_step, plan_episode
+from planner import Planner, backups, pair_values, plan_step, plan_episode
 
 UNREACHABLE = 255  # D beyond the horizon (distances are uint8; horizon <= 254)
 
@@ -188,10 +188,20 @@ def table_pair_values(grid, tables, S, gamma, horizon=200):
     hit = d <= horizon
     V = np.where(hit, float(gamma) ** d, 0.0)
     R = np.where(hit, -(1 - V) / (1 - gamma), -1 / (1 - gamma))
-    end = is_terminal(S, grid.env)
-    V[end], R[end], a[end] = 0.0, 0.0, 0
     V, R = V.astype(np.float32), R.astype(np.float32)
-    return {"a": a, "V": V, "R": R, "V_target": V.copy(), "R_target": R.copy(), "d": d}
+    a[is_terminal(S, grid.env)] = 0
+    pv = {"a": a, "V": V, "R": R, "V_target": V.copy(), "R_target": R.copy(), "d": d}
+    return absorbing(pv, S, grid.env)
+
+
+def absorbing(pv, S, env):
+    """Lemma 1 with nothing after termination: the rows of the terminal states among S
+    get V = R = 0 (and V', R'), in place, so that the waypoint DP values them at 0."""
+    end = is_terminal(S, env)
+    for k in ("V", "R", "V_target", "R_target"):
+        if k in pv:
+            pv[k][end] = 0.0
+    return pv
 
 
 def flag_states(grid, n=None, rng=None):
@@ -301,26 +311,28 @@ class DiagnosticPlanner(Planner):
         super().__init__(agent, waypoints, reward_range, plan, preplanned=preplanned)
 
     def pairs(self, S, targets):
-        """The pair values of S against W: exact (`table_pair_values`), or learned with a
-        terminal row (a flag waypoint) absorbing, V = R = 0 as in `table_pair_values`
-        (Lemma 1, nothing after termination), so that the learned DP values the flag at 0.
-        `reward_from_values`: R = r (1 - V) / (1 - gamma) instead of the R-network, the
-        return of a segment that does not terminate on its way (R*, with the flag in W)."""
+        """The pair values of S against W: exact (`table_pair_values`), or learned (`learned`)."""
         if self.exact_values:
             return table_pair_values(self.grid, self.tables, S, self.gamma)
-        pv = super().pairs(S, targets)
+        return self.learned(super().pairs(S, targets), S)
+
+    def learned(self, pv, S):
+        """The networks' pair values pv of S, R projected: a terminal row (a flag waypoint)
+        absorbing as in `table_pair_values` (`absorbing`); with `reward_from_values`,
+        R = r (1 - V) / (1 - gamma) instead of the R-network, the return of a segment that
+        does not end the episode on its way (R*, with the flag in W). Applying it twice
+        changes nothing."""
         if self.reward is not None:
             for r, v in (("R", "V"), ("R_target", "V_target")):
                 if r in pv:
                     pv[r] = (self.reward * (1 - pv[v]) / (1 - self.gamma)).astype(np.float32)
-        end = is_terminal(S, self.grid.env)
-        for k in ("V", "R", "V_target", "R_target"):
-            if k in pv:
-                pv[k][end] = 0.0
-        return pv
+        return absorbing(pv, S, self.grid.env)
 
     def _solve(self, pv):
-        """The pre-plan, and its selection j*(w) for every waypoint: the plan from w."""
+        """The pre-plan, and its selection j*(w) for every waypoint: the plan from w. A
+        learned pre-plan given as `preplanned` is made `learned` here."""
+        if not self.exact_values:
+            pv = self.learned(pv, self.W)
         super()._solve(pv)
         targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
         select, evaluate = backups(pv["R"], pv["V"], *targets, self.plan.pessimistic, self.usable(pv))
@@ -393,6 +405,10 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
     WF = np.concatenate([W, flag_states(grid, flags, rng)])
     tables = distances(grid, WF, delta)
     exact_WF = table_pair_values(grid, tables, WF, agent.cfg.gamma)
+    # The learned W + F pre-plan, once for every variant with learned values and the flag
+    # (the run's `preplanned` holds W's alone); each planner makes it `learned` itself.
+    learned_WF = pair_values(agent, WF, WF, targets=agent.cfg.clipped,
+                             cutoff=plan.cutoff(agent.cfg.gamma))
     n = len(W)
     starts = []
     for seed in seeds:
@@ -405,8 +421,8 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
         exact_pv = {k: x[:m, :m] for k, x in exact_WF.items()}
         if exact_values:
             variant_plan, pre = replace(plan, bounds=False), exact_pv  # R* lies within the bounds
-        else:  # the run's pre-plan is W's; with the flag, W + F is pre-planned here
-            variant_plan, pre = plan, None if with_flags else preplanned
+        else:
+            variant_plan, pre = plan, learned_WF if with_flags else preplanned
         planner = DiagnosticPlanner(agent, WF[:m], reward_range, variant_plan, pre, grid,
                                     tables[:m], delta, exact_values, exact_actions,
                                     reward_from_values)
