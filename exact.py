@@ -25,7 +25,7 @@ from dataclasses import replace
 import numpy as np
 
 from gcplan import reached, sample_goal
-from planner import Planner, backups, pair_values, plan_step, plan_episode
+from planner import Planner, absorbing, backups, pair_values, plan_step, plan_episode
 
 UNREACHABLE = 255  # D beyond the horizon (distances are uint8; horizon <= 254)
 
@@ -191,17 +191,7 @@ def table_pair_values(grid, tables, S, gamma, horizon=200):
     V, R = V.astype(np.float32), R.astype(np.float32)
     a[is_terminal(S, grid.env)] = 0
     pv = {"a": a, "V": V, "R": R, "V_target": V.copy(), "R_target": R.copy(), "d": d}
-    return absorbing(pv, S, grid.env)
-
-
-def absorbing(pv, S, env):
-    """Lemma 1 with nothing after termination: the rows of the terminal states among S
-    get V = R = 0 (and V', R'), in place, so that the waypoint DP values them at 0."""
-    end = is_terminal(S, env)
-    for k in ("V", "R", "V_target", "R_target"):
-        if k in pv:
-            pv[k][end] = 0.0
-    return pv
+    return absorbing(pv, is_terminal(S, grid.env))
 
 
 def flag_states(grid, n=None, rng=None):
@@ -299,40 +289,24 @@ class DiagnosticPlanner(Planner):
     Both learned: the planner itself. An episode also counts the waypoint switches, and
     the segments chosen: each choice of w_j is followed until w_j is reached or twice
     the steps predicted at the choice (log_gamma V_{w_j}(s)) have passed.
-    `tables`: D_g (`distances`) of every waypoint, in the order of `waypoints`."""
+    `tables`: D_g (`distances`) of every waypoint, in the order of `waypoints`. A flag
+    waypoint is `terminal` (absorbing) for the learned values too, as in the exact model."""
 
     def __init__(self, agent, waypoints, reward_range, plan, preplanned, grid, tables, delta,
-                 exact_values=False, exact_actions=False, reward_from_values=False):
+                 exact_values=False, exact_actions=False):
         self.grid, self.tables, self.delta = grid, tables, delta
         self.exact_values, self.exact_actions = exact_values, exact_actions
-        if reward_from_values and reward_range[0] != reward_range[1]:
-            raise ValueError(f"R from V needs one reward per step, got the range {reward_range}")
-        self.reward = reward_range[0] if reward_from_values else None
-        super().__init__(agent, waypoints, reward_range, plan, preplanned=preplanned)
+        super().__init__(agent, waypoints, reward_range, plan, preplanned=preplanned,
+                         terminal=is_terminal(np.asarray(waypoints), grid.env))
 
     def pairs(self, S, targets):
-        """The pair values of S against W: exact (`table_pair_values`), or learned (`learned`)."""
+        """The pair values of S against W: exact (`table_pair_values`), or the planner's."""
         if self.exact_values:
             return table_pair_values(self.grid, self.tables, S, self.gamma)
-        return self.learned(super().pairs(S, targets), S)
-
-    def learned(self, pv, S):
-        """The networks' pair values pv of S, R projected: a terminal row (a flag waypoint)
-        absorbing as in `table_pair_values` (`absorbing`); with `reward_from_values`,
-        R = r (1 - V) / (1 - gamma) instead of the R-network, the return of a segment that
-        does not end the episode on its way (R*, with the flag in W). Applying it twice
-        changes nothing."""
-        if self.reward is not None:
-            for r, v in (("R", "V"), ("R_target", "V_target")):
-                if r in pv:
-                    pv[r] = (self.reward * (1 - pv[v]) / (1 - self.gamma)).astype(np.float32)
-        return absorbing(pv, S, self.grid.env)
+        return super().pairs(S, targets)
 
     def _solve(self, pv):
-        """The pre-plan, and its selection j*(w) for every waypoint: the plan from w. A
-        learned pre-plan given as `preplanned` is made `learned` here."""
-        if not self.exact_values:
-            pv = self.learned(pv, self.W)
+        """The pre-plan, and its selection j*(w) for every waypoint: the plan from w."""
         super()._solve(pv)
         targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
         select, evaluate = backups(pv["R"], pv["V"], *targets, self.plan.pessimistic, self.usable(pv))
@@ -381,7 +355,7 @@ def plan_value(planner, s, exact_pv_W, exact_pv_s):
 VARIANTS = {  # name: (values exact, actions exact, flag waypoints in W, R from V)
     "a": (False, False, False, False),       # the planner: learned values, learned pi_g
     "a_flag": (False, False, True, False),   # the same with the flag in W: (b)'s W
-    "a_flag_rv": (False, False, True, True),  # and R from the learned V: is R the fault?
+    "a_flag_rv": (False, False, True, True),  # and R from the learned V (PlanConfig): is R the fault?
     "b": (True, False, True, False),         # exact values, learned pi_g
     "c": (False, True, False, False),        # learned values, the exact controller
     "c_flag": (False, True, True, False),    # the same with the flag in W: (d)'s W
@@ -406,7 +380,7 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
     tables = distances(grid, WF, delta)
     exact_WF = table_pair_values(grid, tables, WF, agent.cfg.gamma)
     # The learned W + F pre-plan, once for every variant with learned values and the flag
-    # (the run's `preplanned` holds W's alone); each planner makes it `learned` itself.
+    # (the run's `preplanned` holds W's alone); each planner makes the flag rows absorbing.
     learned_WF = pair_values(agent, WF, WF, targets=agent.cfg.clipped,
                              cutoff=plan.cutoff(agent.cfg.gamma))
     n = len(W)
@@ -422,10 +396,10 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
         if exact_values:
             variant_plan, pre = replace(plan, bounds=False), exact_pv  # R* lies within the bounds
         else:
-            variant_plan, pre = plan, learned_WF if with_flags else preplanned
+            variant_plan = replace(plan, reward_from_values=True) if reward_from_values else plan
+            pre = learned_WF if with_flags else preplanned
         planner = DiagnosticPlanner(agent, WF[:m], reward_range, variant_plan, pre, grid,
-                                    tables[:m], delta, exact_values, exact_actions,
-                                    reward_from_values)
+                                    tables[:m], delta, exact_values, exact_actions)
         runs, stats = [], []
         for seed in seeds:
             s = env.reset(seed=seed)[0]

@@ -22,7 +22,7 @@ import numpy as np
 
 import mlp
 from mlp import MLP, Adam, polyak
-from replay import random_goals, store_episode, trajectory_pairs
+from replay import random_goals, store_episode, terminal_goals, trajectory_pairs
 
 
 @dataclass
@@ -48,6 +48,7 @@ class AgentConfig:
     chain: bool = False                 # after reaching g, continue from there (no reset)
     # Beyond the paper: train on the pairs the planner asks about (README, "Beyond the paper").
     random_goals: float = 0.0           # share of minibatch goals drawn uniformly from the buffer
+    terminal_goals: float = 0.0         # share of minibatch goals: its terminal s', reached at termination
     critics: int = 1                    # independent (Q, R) pairs with their targets (SoRB: 3)
     # Beyond the paper, off by default (tests/test_learner.py; not confirmed on CartPole):
     clip_target: bool = False           # y_Q clipped to V_g's range [0, gamma], as HER clips its targets
@@ -65,8 +66,9 @@ class AgentConfig:
             (self.her_window is None or self.her_window >= 1,
              f"her_window must be None or >= 1, got {self.her_window}"),
             (0 <= self.her_p_keep <= 1 and 0 <= self.frontier_p <= 1 and 0 <= self.random_goals <= 1
-             and 0 <= self.epsilon <= 1,
-             "her_p_keep, frontier_p, random_goals and epsilon are probabilities in [0, 1]"),
+             and 0 <= self.terminal_goals <= 1 and 0 <= self.epsilon <= 1,
+             "her_p_keep, frontier_p, random_goals, terminal_goals and epsilon are "
+             "probabilities in [0, 1]"),
             (self.batch_size >= 1 and self.buffer_size >= 1 and self.delta_steps >= 1,
              "batch_size, buffer_size and delta_steps must be positive"),
             (self.lr > 0 and 0 <= self.tau <= 1, f"need lr > 0 and tau in [0, 1], got {self.lr}, {self.tau}"),
@@ -464,6 +466,8 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, sta
             batch = buffer.sample(cfg.batch_size, rng)
             if cfg.random_goals > 0:
                 random_goals(batch, buffer, cfg.random_goals, rng, reach)
+            if cfg.terminal_goals > 0:
+                terminal_goals(batch, buffer, cfg.terminal_goals, rng)
             agent.update(batch)
         hit = bool(reach(s, g))
         ended = terminated or truncated

@@ -164,6 +164,7 @@ class PlanConfig:
     k_nearest: int = None          # of each waypoint's usable pairs keep the k nearest (SGM)
     deadline_factor: float = None  # m: an edge fails unreached at m x its predicted steps (SGM)
     commit: bool = False           # follow a chosen waypoint until reached or its deadline (SGM)
+    reward_from_values: bool = False  # R = r (1 - V) / (1 - gamma) for the one reward r, not R's net
 
     def __post_init__(self):
         if self.solver not in ("iterate", "policy"):
@@ -215,10 +216,12 @@ class Planner:
     keeps the k nearest of each row's usable pairs. `preplanned`: step 1 done already
     (`pair_values(agent, W, W)` with targets, holding every pair this planner reads),
     shared between variants; `all_pairs`: every network on every pair, as a reference.
+    `terminal` (beyond the paper): which waypoints are terminal states, e.g. MountainCar's
+    flag from the buffer; their rows are `absorbing`, so step 4 values them at exactly 0.
     """
 
     def __init__(self, agent, waypoints, reward_range=None, plan=None, preplanned=None,
-                 chunk_pairs=4096, all_pairs=False):
+                 chunk_pairs=4096, all_pairs=False, terminal=None):
         self.agent, self.chunk_pairs, self.all_pairs = agent, chunk_pairs, all_pairs
         self.plan = plan = PlanConfig() if plan is None else plan
         self.gamma, self.targets = agent.cfg.gamma, agent.cfg.clipped
@@ -234,7 +237,14 @@ class Planner:
             raise ValueError("the planner needs a goal-conditioned agent with an R-network, "
                              "not the standard-RL baseline")
         self.reward_range = reward_range if plan.bounds else None
+        if plan.reward_from_values and (reward_range is None or reward_range[0] != reward_range[1]):
+            raise ValueError(f"R from V needs one reward per step, got the reward range {reward_range}")
+        self.reward = reward_range[0] if plan.reward_from_values else None
         self.W = self._states("waypoints", waypoints)
+        self.terminal = None if terminal is None else np.asarray(terminal, bool)
+        if self.terminal is not None and self.terminal.shape != (len(self.W),):
+            raise ValueError(f"terminal must mark each of the {len(self.W)} waypoints, "
+                             f"got shape {self.terminal.shape}")
         self.cutoff = plan.cutoff(self.gamma)
         if preplanned is None:
             pv = self.pairs(self.W, self.targets)
@@ -246,6 +256,8 @@ class Planner:
                     raise ValueError("the pre-plan holds R, V' and R' only on the pairs of "
                                      "another cut-off (pair_values' cutoff): this planner "
                                      "would read pairs it lacks")
+        if self.terminal is not None:
+            absorbing(pv, self.terminal)
         self._solve(pv)
         self.start_episode()
 
@@ -267,12 +279,20 @@ class Planner:
         return self._project(pair_values(self.agent, S, self.W, targets, self.chunk_pairs, cutoff))
 
     def _project(self, pv):
-        """With `bounds`, R (and R') clipped in place to the bounds that V (V') implies."""
-        if self.reward_range is not None:
-            for r, v in (("R", "V"), ("R_target", "V_target")):
-                if r in pv:
-                    lower, upper = reward_bounds(pv[v], *self.reward_range, self.gamma)
-                    np.clip(pv[r], lower, upper, out=pv[r])
+        """With `bounds`, R (and R') clipped in place to the bounds that V (V') implies.
+        With `reward_from_values`, R = r (1 - V) / (1 - gamma) (R' from V') instead: the
+        return of a segment that does not end the episode on its way, every step paying
+        the one reward r. With the terminal states among the waypoints (`terminal`), a
+        segment need not end the episode to reach them, so this is R's exact value then
+        (tests/test_exact.py); it lies within the bounds (their lower one if r <= 0)."""
+        for r, v in (("R", "V"), ("R_target", "V_target")):
+            if r not in pv:
+                continue
+            if self.reward_range is not None:
+                lower, upper = reward_bounds(pv[v], *self.reward_range, self.gamma)
+                np.clip(pv[r], lower, upper, out=pv[r])
+            if self.reward is not None:
+                pv[r] = (self.reward * (1 - pv[v]) / (1 - self.gamma)).astype(np.float32)
         return pv
 
     def usable(self, pv):
@@ -444,6 +464,16 @@ def make_planner(agent, waypoints, reward_range=None, plan=None, delta=None, **k
 
 
 # ---- beyond the paper: the generalised backup, and the speed tricks ---------------------
+
+def absorbing(pv, terminal):
+    """Lemma 1 with nothing after termination: the rows of the terminal states (the
+    boolean mask `terminal` over the rows of pv) get V = R = 0, and V' = R' = 0, in place,
+    so that the waypoint DP values them at 0 and a segment into one is worth its R alone."""
+    for k in ("V", "R", "V_target", "R_target"):
+        if k in pv:
+            pv[k][terminal] = 0.0
+    return pv
+
 
 def usable_pairs(pairs, fallback=True):
     """The pairs `pairs` (boolean), except that a row with none keeps all of its pairs (a

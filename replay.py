@@ -23,6 +23,7 @@ class ReplayBuffer:
         self.r = np.zeros(capacity, dtype)
         self.r_g = np.zeros(capacity, dtype)
         self.terminated = np.zeros(capacity, bool)
+        self._terminal_states = None  # terminal_states(), made again after every add
 
     def __len__(self):
         return self.size
@@ -37,6 +38,7 @@ class ReplayBuffer:
         self.s2[idx], self.g[idx], self.terminated[idx] = s2, g, terminated
         self.next = (self.next + T) % self.capacity
         self.size = min(self.size + T, self.capacity)
+        self._terminal_states = None
 
     def sample(self, batch_size, rng):
         """A uniform minibatch (with replacement) as a dict of arrays."""
@@ -65,6 +67,15 @@ class ReplayBuffer:
             raise ValueError("cannot sample waypoints from an empty replay buffer")
         idx = rng.choice(self.size, size=min(n, self.size), replace=False)
         return self.s[idx].copy()
+
+    def terminal_states(self):
+        """The stored s' at which the environment terminated (MountainCar's flag, CartPole's
+        fallen pole), in slot order: the goals of `terminal_goals` and the terminal
+        waypoints of `run.Experiment.terminal_waypoints` (beyond the paper). Kept between
+        adds, since a minibatch may ask for it at every update."""
+        if self._terminal_states is None:
+            self._terminal_states = self.s2[:self.size][self.terminated[:self.size]]
+        return self._terminal_states
 
 
 def her_goals(states, goal, K, rng, p_keep=0.5):
@@ -108,12 +119,33 @@ def random_goals(batch, buffer, p, rng, reached):
     (HER's "random" strategy; SoRB trains with 20%). The planner asks Q and R about pairs
     of such states; most of them are far apart, so these are the negatives that local
     goals never give, with the ordinary bootstrapped target. In place on `batch`."""
-    swap = np.flatnonzero(rng.random(len(batch["a"])) < p)
-    if len(swap):
-        g = buffer.s[rng.integers(0, buffer.size, size=len(swap))]
-        batch["g"][swap] = g
-        batch["r_g"][swap] = reached(batch["s2"][swap], g)
+    swap, g = _swap_goals(batch, buffer.s[:len(buffer)], p, rng)
+    batch["r_g"][swap] = reached(batch["s2"][swap], g)
     return batch
+
+
+def terminal_goals(batch, buffer, p, rng):
+    """Beyond the paper: replace each goal of a minibatch, with probability p, by one of
+    the buffer's terminal states (`ReplayBuffer.terminal_states`), none before one is
+    stored. Every terminal state is the one absorbing state of the MDP, so such a goal is
+    reached wherever the episode terminates: r_g = terminated, and V_g(s) = E[gamma^T]
+    for the time T to termination, which Q learns by the ordinary bootstrapped target.
+    These are the values of the terminal waypoints (`run.Experiment.terminal_waypoints`).
+    In place on `batch`."""
+    swap, _ = _swap_goals(batch, buffer.terminal_states(), p, rng)
+    batch["r_g"][swap] = batch["terminated"][swap]
+    return batch
+
+
+def _swap_goals(batch, pool, p, rng):
+    """Each goal of `batch`, with probability p, becomes a state drawn uniformly from pool
+    (none if pool is empty), in place; returns the rows swapped and their new goals."""
+    swap = np.flatnonzero(rng.random(len(batch["a"])) < p)
+    if len(pool) == 0:
+        swap = swap[:0]
+    g = pool[rng.integers(0, len(pool), size=len(swap))] if len(swap) else pool[:0]
+    batch["g"][swap] = g
+    return swap, g
 
 
 def trajectory_pairs(buffer, ks, n, rng):

@@ -76,6 +76,9 @@ class Experiment:
     chain: bool = False          # goal chaining without reset (beyond the paper)
     her_window: int = 10         # HER's K for `planner`; 0: the whole goal episode
     random_goals: float = 0.0    # share of `planner`'s minibatch goals drawn from the buffer
+    terminal_goals: float = 0.0  # share of `planner`'s minibatch goals from the buffer's terminal s'
+    terminal_waypoints: int = 0  # `planner`'s W plus up to this many of them, absorbing
+    reward_from_values: bool = False  # `planner`'s R = r (1 - V) / (1 - gamma) (PlanConfig)
     spread: int = 0              # `planner`'s W by farthest-point sampling from this many states
     critics: int = 1             # `planner`'s ensemble of independent (Q, R) pairs (SoRB: 3)
     batch_size: int = 32         # `planner`'s minibatch per TD update (the paper: 32)
@@ -93,9 +96,10 @@ class Experiment:
                      "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
-        if min(self.her_window, self.spread, self.jobs) < 0 or not 0 <= self.random_goals <= 1:
-            raise ValueError("--her-window, --spread and --jobs must not be negative, "
-                             "--random-goals must lie in [0, 1]")
+        if (min(self.her_window, self.spread, self.jobs, self.terminal_waypoints) < 0
+                or not 0 <= self.random_goals <= 1 or not 0 <= self.terminal_goals <= 1):
+            raise ValueError("--her-window, --spread, --terminal-waypoints and --jobs must not be "
+                             "negative, --random-goals and --terminal-goals must lie in [0, 1]")
         if self.distance_bins == 1 or self.distance_bins < 0:
             raise ValueError(f"--distance-bins must be 0 or at least 2, got {self.distance_bins}")
         if self.distance_bins and self.clip_target:
@@ -112,7 +116,8 @@ BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
 
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper);
 # --relative-goals is input handling and holds for both settings, so it is not among them.
-PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, spread=0, critics=1,
+PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, terminal_goals=0.0,
+             terminal_waypoints=0, reward_from_values=False, spread=0, critics=1,
              batch_size=32, distance_bins=0, clip_target=False, act_on_target=False, planner="paper")
 
 PRESETS = {
@@ -168,12 +173,12 @@ def train_method(method, exp, seed, delta, out):
         if step >= next_eval or step == exp.steps:
             # Common random numbers: planner and planner_noclip see the same goals,
             # waypoints are drawn alike, and plan episodes start from the same states.
-            results, waypoints = evaluate(method, agent, buffer, eval_env, delta, exp,
-                                          np.random.default_rng([seed, 3, step]))
+            results, plan = evaluate(method, agent, buffer, eval_env, delta, exp,
+                                     np.random.default_rng([seed, 3, step]))
             results[method].update(best)
             rows += record(results, out, seed, method, step)
-            if waypoints is not None:  # the agent, to plan again (`python run.py replan`)
-                arrays = dict(waypoints=waypoints, delta=delta, reward_range=buffer.reward_range())
+            if plan is not None:  # the agent, to plan again (`python run.py replan`)
+                arrays = dict(**plan, delta=delta, reward_range=buffer.reward_range())
                 agent.save(os.path.join(out, f"seed{seed}_{method}.npz"), **arrays)
                 if exp.keep_agents:  # and this evaluation's, kept (`replan --step`)
                     agent.save(os.path.join(out, f"seed{seed}_{method}_step{step}.npz"), **arrays)
@@ -201,8 +206,9 @@ def record(results, out, seed, method, step):
 
 
 def evaluate(method, agent, buffer, env, delta, exp, rng):
-    """The evaluation of Sec. 4: returns ({method: metrics}, waypoints or None); with
-    --ablation also a `planner:<variant>` entry for every planner of PLANNERS."""
+    """The evaluation of Sec. 4: returns ({method: metrics}, the waypoints W and which of
+    them are terminal, or None); with --ablation also a `planner:<variant>` entry for
+    every planner of PLANNERS."""
 
     # Exploration (Sec. 5): how many training episodes ended in a terminal state
     # (MountainCar's flag, CartPole's fallen pole); the buffer holds min(buffer_size,
@@ -219,6 +225,11 @@ def evaluate(method, agent, buffer, env, delta, exp, rng):
     else:
         waypoints = buffer.sample_states(exp.waypoints, rng)
     seeds = [int(x) for x in rng.integers(2**31, size=exp.plan_episodes)]
+    ends = buffer.terminal_states() if method != "planner_paper" and exp.terminal_waypoints else []
+    if len(ends):  # beyond the paper: terminal waypoints, e.g. the flag (Planner's `terminal`)
+        ends = ends[rng.choice(len(ends), min(exp.terminal_waypoints, len(ends)), replace=False)]
+        waypoints = np.concatenate([waypoints, ends])
+    terminal = np.arange(len(waypoints)) >= len(waypoints) - len(ends)
     variants = {method: plan_config(exp, method)}
     if method == "planner":  # every variant with --ablation; else the paper's planner, unless
         # the run shows it already, on the paper's agents (planner_paper)
@@ -238,7 +249,7 @@ def evaluate(method, agent, buffer, env, delta, exp, rng):
             results[name] = dict(results[same[0]])
             continue
         results[name] = plan_evaluate(agent, plan, waypoints, buffer.reward_range(), preplanned,
-                                      env, seeds, delta)
+                                      env, seeds, delta, terminal)
         results[name]["plan_seconds"] += preplan_s
     results[method].update(gc_return=gc_true, gc_value_true=gc_true, gc_value_est=gc_est,
                            train_terminations=terminations,
@@ -247,10 +258,11 @@ def evaluate(method, agent, buffer, env, delta, exp, rng):
         results[method].update(decomposition(agent, variants[method], waypoints, buffer.reward_range(),
                                              preplanned, env, seeds, delta,
                                              np.random.default_rng(rng.integers(2**63))))
-    return results, waypoints
+    return results, {"waypoints": waypoints, "terminal": terminal}
 
 
-def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, delta):
+def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, delta,
+                  terminal=None):
     """Waypoint planning (Algorithm 2) with the planner variant `plan`: one episode per
     seed, re-planning at every step (Sec. 4.2). Mean return, the discounted return and
     the planner's estimate V(s_0) of it (Sec. 4.3), whether the DP converged, and the
@@ -258,7 +270,7 @@ def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
 
     t = time.perf_counter()
     planner, runs, _ = plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta,
-                                     preplanned)
+                                     preplanned, terminal)
     cleanups = {} if plan.deadline_factor is None else {"plan_cleanups": float(planner.cleanups)}
     return {"external_return": float(runs[:, 0].mean()), "ext_value_true": float(runs[:, 1].mean()),
             "ext_value_est": float(runs[:, 2].mean()),
@@ -267,14 +279,17 @@ def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
             "plan_seconds": time.perf_counter() - t, **cleanups}
 
 
-def plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta, preplanned=None):
-    """Algorithm 2 with the planner variant `plan`: the pre-plan over the waypoints, then
-    one episode per seed, re-planning at every step (`plan_episode`). Returns the planner,
-    the episodes' (return, discounted return, V(s0)) and the seconds of the pre-plan."""
+def plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta, preplanned=None,
+                  terminal=None):
+    """Algorithm 2 with the planner variant `plan`: the pre-plan over the waypoints (those
+    marked `terminal` absorbing), then one episode per seed, re-planning at every step
+    (`plan_episode`). Returns the planner, the episodes' (return, discounted return,
+    V(s0)) and the seconds of the pre-plan."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
         t = time.perf_counter()
-        planner = make_planner(agent, waypoints, reward_range, plan, preplanned=preplanned, delta=delta)
+        planner = make_planner(agent, waypoints, reward_range, plan, preplanned=preplanned,
+                               delta=delta, terminal=terminal)
         preplan = time.perf_counter() - t
         runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
     return planner, runs, preplan
@@ -307,6 +322,7 @@ def make_config(exp, method):
     return AgentConfig(hidden=tuple(exp.hidden), relative_goals=exp.relative_goals,
                        clipped=method != "planner_noclip", goals=exp.goals, chain=exp.chain,
                        her_window=exp.her_window or None, random_goals=exp.random_goals,
+                       terminal_goals=exp.terminal_goals,
                        critics=exp.critics, batch_size=exp.batch_size,
                        distance_bins=exp.distance_bins, clip_target=exp.clip_target,
                        act_on_target=exp.act_on_target)
@@ -314,11 +330,12 @@ def make_config(exp, method):
 
 def plan_config(exp, method):
     """How `method`'s agent plans (Algorithm 2) in the experiment exp: the variant
-    exp.planner, the paper's planner for `planner_paper`; without target networks
-    (`planner_noclip`) the pessimistic backup has no second member and is left out."""
+    exp.planner, with R from V if exp.reward_from_values, the paper's planner for
+    `planner_paper`; without target networks (`planner_noclip`) the pessimistic backup
+    has no second member and is left out."""
     if method == "planner_paper":
         return PLANNERS["paper"]
-    plan = PLANNERS[exp.planner]
+    plan = replace(PLANNERS[exp.planner], reward_from_values=exp.reward_from_values)
     return replace(plan, pessimistic=False) if method == "planner_noclip" else plan
 
 
@@ -722,6 +739,13 @@ def parse_settings(argv):
                    "0: the whole goal episode")
     p.add_argument("--random-goals", type=float,
                    help="share of `planner`'s minibatch goals drawn uniformly from the buffer")
+    p.add_argument("--terminal-goals", type=float, help="share of `planner`'s minibatch goals "
+                   "drawn from the buffer's terminal states (the paper: 0)")
+    p.add_argument("--terminal-waypoints", type=int, help="`planner`'s W plus up to this many of "
+                   "the buffer's terminal states, valued 0 (the paper: 0)")
+    p.add_argument("--reward-from-values", action="store_true", default=None,
+                   help="`planner`'s R = r (1 - V) / (1 - gamma) from its V, not the R-network "
+                        "(one reward per step, e.g. MountainCar's -1; the paper: off)")
     p.add_argument("--spread", type=int, help="`planner`'s waypoints by farthest-point sampling "
                    "from this many buffer states (0: uniform, the paper)")
     p.add_argument("--critics", type=int, help="`planner`'s ensemble size: independent (Q, R) "
@@ -861,7 +885,8 @@ def replan_one(task):
     plan = PLANNERS[variant]
     planner, runs, preplan = plan_episodes(
         agent, plan, arrays["waypoints"], tuple(arrays["reward_range"]),
-        gym.make(env_id), [10_000 + i for i in range(episodes)], arrays["delta"])
+        gym.make(env_id), [10_000 + i for i in range(episodes)], arrays["delta"],
+        terminal=arrays.get("terminal"))
     return {"path": path, "variant": variant, "return": runs[:, 0].mean(),
             "worst": runs[:, 0].min(), "true": runs[:, 1].mean(), "estimate": runs[:, 2].mean(),
             "converged": bool(planner.info["converged"]), "preplan_s": preplan,

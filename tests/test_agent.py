@@ -816,7 +816,8 @@ def test_update_refuses_a_diverged_loss_and_leaves_the_networks_alone():
 
 @pytest.mark.parametrize("field, value", [
     ("goals", "fronteir"), ("gamma", 1.0), ("gamma", 0.0), ("her_window", 0),
-    ("random_goals", 1.5), ("epsilon", -0.1), ("batch_size", 0), ("lr", 0.0), ("critics", 0),
+    ("random_goals", 1.5), ("terminal_goals", -0.5), ("epsilon", -0.1), ("batch_size", 0),
+    ("lr", 0.0), ("critics", 0),
     ("critics", 2.0)])
 def test_config_refuses_values_that_would_silently_mean_something_else(field, value):
     with pytest.raises(ValueError, match=field.split("_")[0]):

@@ -3,6 +3,7 @@ env.step, the grid's breadth-first search against brute force on the grid MDP an
 (through a sandwich derived below) against brute force in the true simulator, the exact
 controller, the optimal return and the exact pair values fed to the planner."""
 import itertools
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -402,8 +403,7 @@ def test_learned_values_with_the_flag_in_w_value_it_at_zero(env, grid, delta, wa
                                    exact.distances(grid, waypoints, delta), delta)
     plain = planner.Planner(agent, waypoints, (-1.0, -1.0), DEFAULT_PLAN)
     assert np.all(diag.v[end] == 0) and not np.all(plain.v[end] == 0)
-    rows = diag.pairs(waypoints, True)
-    assert all(np.all(rows[k][end] == 0) for k in ("V", "R", "V_target", "R_target"))
+    np.testing.assert_array_equal(diag.terminal, end)
     s = np.asarray(env.reset(seed=1)[0], np.float32)[None]
     got, want = diag.pairs(s, True), plain.pairs(s, True)
     assert got.keys() == want.keys()
@@ -413,12 +413,13 @@ def test_learned_values_with_the_flag_in_w_value_it_at_zero(env, grid, delta, wa
 
 def test_reward_from_values_is_the_return_of_a_segment_that_does_not_terminate(env, grid, delta,
                                                                                waypoints):
-    """Variant "a_flag_rv": R = r (1 - V) / (1 - gamma) (and R' from V') in place of the
-    R-network, with V the networks' own; on exact values that R is R* wherever the segment
-    does not end the episode; a reward range with more than one reward is refused."""
+    """Variant "a_flag_rv", PlanConfig.reward_from_values: R = r (1 - V) / (1 - gamma) (and
+    R' from V') in place of the R-network, with V the networks' own; on exact values that
+    R is R* wherever the segment does not end the episode; a reward range with more than
+    one reward is refused."""
     agent, tables = small_agent(), exact.distances(grid, waypoints, delta)
-    diag = exact.DiagnosticPlanner(agent, waypoints, (-1.0, -1.0), DEFAULT_PLAN, None, grid,
-                                   tables, delta, reward_from_values=True)
+    diag = planner.Planner(agent, waypoints, (-1.0, -1.0),
+                           replace(DEFAULT_PLAN, reward_from_values=True))
     plain = planner.Planner(agent, waypoints, (-1.0, -1.0), DEFAULT_PLAN)
     s = np.asarray(env.reset(seed=1)[0], np.float32)[None]
     got, want = diag.pairs(s, True), plain.pairs(s, True)
@@ -429,9 +430,10 @@ def test_reward_from_values_is_the_return_of_a_segment_that_does_not_terminate(e
                                atol=1e-4)
     star = exact.table_pair_values(grid, tables, s, GAMMA)
     np.testing.assert_allclose(star["R"], -(1 - star["V"]) / (1 - GAMMA), rtol=1e-5, atol=1e-4)
-    with pytest.raises(ValueError, match="one reward per step"):
-        exact.DiagnosticPlanner(agent, waypoints, (-1.0, 0.0), DEFAULT_PLAN, None, grid, tables,
-                                delta, reward_from_values=True)
+    for reward_range in ((-1.0, 0.0), None):
+        with pytest.raises(ValueError, match="one reward per step"):
+            planner.Planner(agent, waypoints, reward_range,
+                            replace(DEFAULT_PLAN, bounds=False, reward_from_values=True))
 
 
 def test_the_decomposition_measures_every_variant_and_its_a_is_the_planner(env, delta, waypoints):

@@ -631,6 +631,44 @@ def test_planner_shares_one_preplan_between_variants(clipped, plan):
         assert np.all(own.v <= 1.0 / (1.0 - agent.cfg.gamma) + 1e-6)
 
 
+@settings(max_examples=20, **SETTINGS)
+@given(seed=seeds, plan=st.sampled_from([{}, dict(bounds=True, max_segment=3, pessimistic=True),
+                                         dict(bounds=True, max_segment=3, solver="policy")]),
+       n_terminal=st.integers(1, 5))
+def test_terminal_waypoints_are_absorbing_and_worth_zero(seed, plan, n_terminal):
+    """Planner(terminal=mask): the marked waypoints' rows of the pre-plan are V = R = 0
+    (and V', R'), so the DP values them at exactly 0 and plans as on a pre-plan zeroed by
+    hand; from a state, a segment into a terminal waypoint is worth its R_w(s) alone.
+    A mask of the wrong length is refused."""
+    from gcplan import Agent, AgentConfig
+
+    rng = np.random.default_rng(seed)
+    agent = Agent(3, 2, AgentConfig(hidden=(16, 16)), rng)
+    W = rng.standard_normal((12, 3)).astype(np.float32)
+    terminal = np.zeros(len(W), bool)
+    terminal[rng.choice(len(W), n_terminal, replace=False)] = True
+    plan = planner.PlanConfig(**plan)
+    shared = planner.pair_values(agent, W, W, targets=True)
+    zeroed = {k: x.copy() for k, x in shared.items()}
+    for k in ("V", "R", "V_target", "R_target"):
+        zeroed[k][terminal] = 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        marked = planner.Planner(agent, W, (-1.0, 1.0), plan, preplanned=shared, terminal=terminal)
+        by_hand = planner.Planner(agent, W, (-1.0, 1.0), plan, preplanned=zeroed)
+        unmarked = planner.Planner(agent, W, (-1.0, 1.0), plan, preplanned=shared)
+    assert np.all(marked.v[terminal] == 0.0)
+    np.testing.assert_array_equal(marked.v, by_hand.v)
+    assert np.all(unmarked.v[terminal] != 0.0)  # the networks alone do not know they end
+    s = rng.standard_normal(3).astype(np.float32)
+    j, value, pv = marked.next_waypoint(s, evaluate=True)
+    assert marked.act(s) == by_hand.act(s) and value == by_hand.value(s)
+    if terminal[j] and not plan.pessimistic:
+        assert value == pytest.approx(float(pv["R"][0, j]), abs=1e-6)
+    with pytest.raises(ValueError, match="terminal must mark each of the 12 waypoints"):
+        planner.Planner(agent, W, (-1.0, 1.0), plan, preplanned=shared, terminal=terminal[:-1])
+
+
 @settings(max_examples=100, **SETTINGS)
 @given(RV=square_matrices(), data=st.data(), restrict=st.booleans())
 def test_pessimistic_ensemble_of_two(RV, data, restrict):

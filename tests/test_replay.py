@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 
 from gcplan import reached
 from replay import (ReplayBuffer, farthest_points, her_goals, random_goals, store_episode,
-                    trajectory_pairs)
+                    terminal_goals, trajectory_pairs)
 
 
 # ---- ring buffer ---------------------------------------------------------------------------
@@ -340,6 +340,58 @@ def test_random_goals_swap_goals_for_stored_states_and_relabel(p, seed):
         assert not swapped.any()
     if p == 1.0:
         assert swapped.all()  # no stored state equals the original goal (9, 9)
+
+
+@settings(deadline=None, max_examples=30)
+@given(capacity=st.integers(1, 40), sizes=st.lists(st.integers(1, 15), min_size=1, max_size=6),
+       seed=st.integers(0, 2**32 - 1))
+def test_terminal_states_are_the_stored_terminal_next_states_after_every_add(capacity, sizes, seed):
+    """terminal_states() is s' of every stored transition that terminated, in slot order,
+    also once the ring overwrites old transitions; asked twice between adds, the same."""
+    rng = np.random.default_rng(seed)
+    buf = ReplayBuffer(capacity, 2)
+    for T in (min(T, capacity) for T in sizes):
+        s2 = rng.normal(size=(T, 2)).astype(np.float32)
+        ends = rng.random(T) < 0.3
+        buf.add(s2 - 1, np.zeros(T, int), np.zeros(T), np.zeros(T), s2, s2, ends)
+        expect = buf.s2[:len(buf)][buf.terminated[:len(buf)]]
+        np.testing.assert_array_equal(buf.terminal_states(), expect)
+        np.testing.assert_array_equal(buf.terminal_states(), expect)
+
+
+@settings(deadline=None, max_examples=30)
+@given(p=st.sampled_from([0.25, 1.0]), seed=st.integers(0, 2**32 - 1))
+def test_terminal_goals_are_stored_terminal_states_reached_at_termination(p, seed):
+    """With probability p a goal becomes one of the stored terminal states, with r_g = 1
+    exactly where the transition terminated (the one absorbing state, whichever terminal
+    state is met); every other field and goal is kept; before any terminal state is
+    stored the batch is left as it was."""
+    rng = np.random.default_rng(seed)
+    buf = ReplayBuffer(400, 2)
+    n = 200
+    s = rng.normal(size=(n, 2)).astype(np.float32)
+    buf.add(s, np.zeros(n, int), np.ones(n), np.zeros(n), s + 0.1, np.full((n, 2), 9.0), np.zeros(n, bool))
+    batch = buf.sample(64, rng)
+    before = {k: v.copy() for k, v in batch.items()}
+    terminal_goals(batch, buf, 1.0, rng)
+    for k in before:
+        np.testing.assert_array_equal(batch[k], before[k])
+    ends = rng.random(n) < 0.2
+    buf.add(s, np.zeros(n, int), np.ones(n), np.zeros(n), s + 0.1, np.full((n, 2), 9.0), ends)
+    batch = buf.sample(256, rng)
+    before = {k: v.copy() for k, v in batch.items()}
+    terminal_goals(batch, buf, p, rng)
+    swapped = np.any(batch["g"] != before["g"], axis=1)
+    terminal = {tuple(x) for x in (s + 0.1)[ends]}
+    assert all(tuple(g) in terminal for g in batch["g"][swapped])
+    np.testing.assert_array_equal(batch["g"][~swapped], before["g"][~swapped])
+    np.testing.assert_array_equal(batch["r_g"][swapped], batch["terminated"][swapped])
+    np.testing.assert_array_equal(batch["r_g"][~swapped], before["r_g"][~swapped])
+    for k in ("s", "a", "r", "s2", "terminated"):
+        np.testing.assert_array_equal(batch[k], before[k])
+    assert swapped.all() if p == 1.0 else 0 < swapped.sum() < len(swapped)
+    if p == 1.0:  # some rows terminated (all 256 not: 0.9^256), and they reach their goals
+        assert batch["r_g"].any()
 
 
 def test_trajectory_pairs_are_k_steps_apart_on_one_trajectory_also_across_the_ring():

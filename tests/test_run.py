@@ -190,6 +190,58 @@ def test_a_planner_refuses_a_preplan_of_another_cut_off():
             Planner(agent, W, (1.0, 1.0), plan, preplanned=preplan)
 
 
+def test_terminal_waypoints_join_w_absorbing_for_planner_alone(monkeypatch, tmp_path):
+    """--terminal-waypoints 5: `planner`'s W is the uniform waypoints it had without the
+    option, then 5 distinct terminal states of the buffer, marked terminal for every
+    planner it builds, and saved with the agent; the start states are unchanged; the
+    paper's setting plans on W alone. --terminal-goals 1: every minibatch goal of
+    `planner`'s updates is a stored terminal state, once one is stored.
+    --reward-from-values: `planner` plans with R from V, the paper's setting without."""
+    from gcplan import goal_episode, goal_scale
+    from replay import ReplayBuffer
+
+    s = replace(run.Experiment(), **quick_settings(), terminal_waypoints=5, terminal_goals=1.0,
+                reward_from_values=True)
+    assert run.beyond_paper(s) and run.make_config(s, "planner_paper").terminal_goals == 0.0
+    env, rng = gym.make("CartPole-v1"), np.random.default_rng(0)
+    agent, buffer = Agent(4, 2, run.make_config(s, "planner"), rng), ReplayBuffer(10_000, 4)
+    delta = goal_scale(env, rng, agent.cfg.delta_steps)
+    goals = []
+    real_update = agent.update
+    monkeypatch.setattr(agent, "update", lambda batch: (goals.append(batch["g"].copy()),
+                                                        real_update(batch))[1])
+    while len(buffer.terminal_states()) < 8:
+        goal_episode(env, agent, buffer, delta, rng)
+    ends = {tuple(x) for x in buffer.terminal_states()}
+    assert all(tuple(g) in ends for batch in goals[-20:] for g in batch)
+    built, starts = [], []
+    real_make, real_episode = run.make_planner, run.plan_episode
+    monkeypatch.setattr(run, "make_planner", lambda *a, **kw: (built.append((kw["terminal"], a[3])),
+                                                               real_make(*a, **kw))[1])
+    monkeypatch.setattr(run, "plan_episode", lambda env_, p, seed: (starts.append(seed),
+                                                                    real_episode(env_, p, seed))[1])
+    plans = {}
+    for name, exp in (("with", s), ("without", replace(s, terminal_waypoints=0))):
+        for method in ("planner", "planner_paper"):
+            built.clear(), starts.clear()
+            _, plans[name, method] = run.evaluate(method, agent, buffer, env, delta, exp,
+                                                  np.random.default_rng(1))
+            plans[name, method].update(built=list(built), starts=list(starts))
+    W, terminal = plans["with", "planner"]["waypoints"], plans["with", "planner"]["terminal"]
+    plain = plans["without", "planner"]["waypoints"]
+    assert terminal.sum() == 5 and np.all(terminal[-5:]) and len(W) == len(plain) + 5
+    np.testing.assert_array_equal(W[:-5], plain)
+    assert len({tuple(w) for w in W[-5:]}) == 5 and all(tuple(w) in ends for w in W[-5:])
+    assert all(np.array_equal(t, terminal) and plan.reward_from_values
+               for t, plan in plans["with", "planner"]["built"])
+    assert not plans["with", "planner_paper"]["terminal"].any()
+    assert not any(plan.reward_from_values for _, plan in plans["with", "planner_paper"]["built"])
+    assert plans["with", "planner"]["starts"] == plans["without", "planner"]["starts"]
+    path = tmp_path / "agent.npz"  # saved as the run saves it, so that replan plans alike
+    agent.save(path, waypoints=W, terminal=terminal, delta=delta, reward_range=buffer.reward_range())
+    np.testing.assert_array_equal(Agent.load(path)[1]["terminal"], terminal)
+
+
 def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
     """--critics 3: `planner` trains three members; the paper's setting and DQN keep one."""
     s = replace(run.Experiment(), critics=3)
@@ -201,9 +253,11 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
     (["--clip-target"], "clip_target", True, False),
     (["--act-on-target"], "act_on_target", True, False),
     (["--batch-size", "128"], "batch_size", 128, 32),
-    (["--distance-bins", "40"], "distance_bins", 40, 0)])
+    (["--distance-bins", "40"], "distance_bins", 40, 0),
+    (["--terminal-goals", "0.25"], "terminal_goals", 0.25, 0.0)])
 def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, paper):
-    """--clip-target, --act-on-target, --batch-size and --distance-bins: beyond the paper, so the paper's
+    """--clip-target, --act-on-target, --batch-size, --distance-bins and --terminal-goals:
+    beyond the paper, so the paper's
     setting is trained beside; only `planner`'s AgentConfig has them, the paper's and
     DQN's keep the paper's value."""
     s, _, _ = run.parse_settings(["cartpole", *flags, "--out", str(tmp_path / "run")])
@@ -240,6 +294,8 @@ def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
     (["cartpole", "--critics", "0"], "--critics must be positive, got 0"),
     (["cartpole", "--batch-size", "0"], "--batch-size must be positive, got 0"),
     (["cartpole", "--distance-bins", "1"], "--distance-bins must be 0 or at least 2, got 1"),
+    (["cartpole", "--terminal-goals", "1.5"], "--terminal-goals must lie in [0, 1]"),
+    (["cartpole", "--terminal-waypoints", "-1"], "--terminal-waypoints and --jobs must not be negative"),
     (["cartpole", "--distance-bins", "40", "--clip-target"], "--clip-target clips a scalar y_Q"),
     (["cartpole", "--out", "/proc/not-here"], "is not writable"),
 ])
