@@ -315,16 +315,22 @@ def test_her_whole_episode_window_is_the_window_of_length_T(T, seed):
         assert max(firsts) > T // 2
 
 
+def goal_buffer(rng, capacity, n):
+    """A buffer holding n transitions s -> s + 0.1 (s normal), none terminal, goal (9, 9)."""
+    buf = ReplayBuffer(capacity, 2)
+    s = rng.normal(size=(n, 2)).astype(np.float32)
+    buf.add(s, np.zeros(n, int), np.ones(n), np.zeros(n), s + 0.1, np.full((n, 2), 9.0), np.zeros(n, bool))
+    return buf, s
+
+
 @settings(deadline=None, max_examples=30)
 @given(p=st.sampled_from([0.0, 0.25, 1.0]), seed=st.integers(0, 2**32 - 1))
 def test_random_goals_swap_goals_for_stored_states_and_relabel(p, seed):
     """With probability p a goal becomes a uniformly drawn stored state, with r_g
     recomputed by the reach test; every other field, and every goal not drawn, is kept."""
     rng = np.random.default_rng(seed)
-    buf = ReplayBuffer(500, 2)
     n = 300
-    s = rng.normal(size=(n, 2)).astype(np.float32)
-    buf.add(s, np.zeros(n, int), np.ones(n), np.zeros(n), s + 0.1, np.full((n, 2), 9.0), np.zeros(n, bool))
+    buf, s = goal_buffer(rng, 500, n)
     batch = buf.sample(256, rng)
     before = {k: v.copy() for k, v in batch.items()}
     delta = np.array([0.5, 0.5], np.float32)
@@ -367,10 +373,8 @@ def test_terminal_goals_are_stored_terminal_states_reached_at_termination(p, see
     state is met); every other field and goal is kept; before any terminal state is
     stored the batch is left as it was."""
     rng = np.random.default_rng(seed)
-    buf = ReplayBuffer(400, 2)
     n = 200
-    s = rng.normal(size=(n, 2)).astype(np.float32)
-    buf.add(s, np.zeros(n, int), np.ones(n), np.zeros(n), s + 0.1, np.full((n, 2), 9.0), np.zeros(n, bool))
+    buf, s = goal_buffer(rng, 400, n)
     batch = buf.sample(64, rng)
     before = {k: v.copy() for k, v in batch.items()}
     terminal_goals(batch, buf, 1.0, rng)
