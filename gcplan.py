@@ -49,6 +49,7 @@ class AgentConfig:
     # Beyond the paper: train on the pairs the planner asks about (README, "Beyond the paper").
     random_goals: float = 0.0           # share of minibatch goals drawn uniformly from the buffer
     terminal_goals: float = 0.0         # share of minibatch goals: its terminal s', reached at termination
+    unclipped_terminal_goals: bool = False  # their y_Q, y_R by Eq. 5, without Eq. 6's min
     critics: int = 1                    # independent (Q, R) pairs with their targets (SoRB: 3)
     # Beyond the paper, off by default (tests/test_learner.py; not confirmed on CartPole):
     clip_target: bool = False           # y_Q clipped to V_g's range [0, gamma], as HER clips its targets
@@ -77,6 +78,8 @@ class AgentConfig:
             (isinstance(self.distance_bins, int) and not isinstance(self.distance_bins, bool)
              and (self.distance_bins == 0 or self.distance_bins >= 2),
              f"distance_bins must be 0 or an integer >= 2, got {self.distance_bins!r}"),
+            (not self.unclipped_terminal_goals or (self.terminal_goals > 0 and not self.distance_bins),
+             "unclipped_terminal_goals needs terminal_goals > 0 and the scalar Q (distance_bins 0)"),
             (not (self.distance_bins and self.clip_target),
              "clip_target clips a scalar y_Q; with distance_bins y_Q is a distribution, whose "
              "value lies in [0, gamma] already"),
@@ -319,6 +322,9 @@ class Agent:
         The DQN baseline: g = 0, r in place of gamma r_g, d = terminated, no R.
         An ensemble: a' and pi_g(s) from the members' mean Q, each member's y its own.
         cfg.clip_target (beyond the paper): y_Q clipped to [0, gamma], where V_g lies.
+        cfg.unclipped_terminal_goals (beyond the paper): the rows of batch["terminal_goal"]
+        (`replay.terminal_goals`) by Eq. 5, a' and both targets without the min, whose
+        underestimate compounds over the long way to termination (RESULTS.md).
         """
         cfg, s, a, r, s2 = self.cfg, batch["s"], batch["a"], batch["r"], batch["s2"]
         B = len(a)
@@ -338,6 +344,10 @@ class Agent:
         online, target_s2 = self.values(Q.online), self.values(Q.target_s2)
         pi = np.argmax(ensemble_mean(online), axis=-1)  # pi_g(s) and pi_g(s'), 2B rows
         a2 = pi[B:] if cfg.clipped else np.argmax(ensemble_mean(target_s2), axis=-1)  # a'
+        if cfg.clipped and cfg.unclipped_terminal_goals and "terminal_goal" in batch:
+            eq5 = batch["terminal_goal"]
+            a2 = np.where(eq5, np.argmax(ensemble_mean(target_s2), axis=-1), a2)
+            clip = lambda online, target: np.where(eq5[:, None], target, np.minimum(online, target))
         if cfg.distance_bins:  # beyond the paper: y_Q as a distribution of T (SoRB)
             target = self.distance_target(Q, at(online[:, B:], a2), at(target_s2, a2), a2,
                                           r_g == 1, batch["terminated"])

@@ -131,9 +131,12 @@ def terminal_goals(batch, buffer, p, rng):
     reached wherever the episode terminates: r_g = terminated, and V_g(s) = E[gamma^T]
     for the time T to termination, which Q learns by the ordinary bootstrapped target.
     These are the values of the terminal waypoints (`run.Experiment.terminal_waypoints`).
-    In place on `batch`."""
+    In place on `batch`, which also gets `terminal_goal`, the rows swapped (for
+    `AgentConfig.unclipped_terminal_goals`)."""
     swap, _ = _swap_goals(batch, buffer.terminal_states(), p, rng)
     batch["r_g"][swap] = batch["terminated"][swap]
+    batch["terminal_goal"] = np.zeros(len(batch["a"]), bool)
+    batch["terminal_goal"][swap] = True
     return batch
 
 

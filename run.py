@@ -77,6 +77,7 @@ class Experiment:
     her_window: int = 10         # HER's K for `planner`; 0: the whole goal episode
     random_goals: float = 0.0    # share of `planner`'s minibatch goals drawn from the buffer
     terminal_goals: float = 0.0  # share of `planner`'s minibatch goals from the buffer's terminal s'
+    unclipped_terminal_goals: bool = False  # their targets by Eq. 5 (AgentConfig)
     terminal_waypoints: int = 0  # `planner`'s W plus up to this many of them, absorbing
     reward_from_values: bool = False  # `planner`'s R = r (1 - V) / (1 - gamma) (PlanConfig)
     spread: int = 0              # `planner`'s W by farthest-point sampling from this many states
@@ -102,6 +103,9 @@ class Experiment:
                              "negative, --random-goals and --terminal-goals must lie in [0, 1]")
         if self.distance_bins == 1 or self.distance_bins < 0:
             raise ValueError(f"--distance-bins must be 0 or at least 2, got {self.distance_bins}")
+        if self.unclipped_terminal_goals and (not self.terminal_goals or self.distance_bins):
+            raise ValueError("--unclipped-terminal-goals needs --terminal-goals P > 0 and the "
+                             "scalar Q (no --distance-bins)")
         if self.distance_bins and self.clip_target:
             raise ValueError("--clip-target clips a scalar y_Q: with --distance-bins y_Q is a "
                              "distribution, whose value lies in [0, gamma] already")
@@ -117,7 +121,8 @@ BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper);
 # --relative-goals is input handling and holds for both settings, so it is not among them.
 PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, terminal_goals=0.0,
-             terminal_waypoints=0, reward_from_values=False, spread=0, critics=1,
+             unclipped_terminal_goals=False, terminal_waypoints=0, reward_from_values=False,
+             spread=0, critics=1,
              batch_size=32, distance_bins=0, clip_target=False, act_on_target=False, planner="paper")
 
 PRESETS = {
@@ -323,6 +328,7 @@ def make_config(exp, method):
                        clipped=method != "planner_noclip", goals=exp.goals, chain=exp.chain,
                        her_window=exp.her_window or None, random_goals=exp.random_goals,
                        terminal_goals=exp.terminal_goals,
+                       unclipped_terminal_goals=exp.unclipped_terminal_goals,
                        critics=exp.critics, batch_size=exp.batch_size,
                        distance_bins=exp.distance_bins, clip_target=exp.clip_target,
                        act_on_target=exp.act_on_target)
@@ -741,6 +747,8 @@ def parse_settings(argv):
                    help="share of `planner`'s minibatch goals drawn uniformly from the buffer")
     p.add_argument("--terminal-goals", type=float, help="share of `planner`'s minibatch goals "
                    "drawn from the buffer's terminal states (the paper: 0)")
+    p.add_argument("--unclipped-terminal-goals", action="store_true", default=None,
+                   help="the terminal goals' targets by Eq. 5, without Eq. 6's min")
     p.add_argument("--terminal-waypoints", type=int, help="`planner`'s W plus up to this many of "
                    "the buffer's terminal states, valued 0 (the paper: 0)")
     p.add_argument("--reward-from-values", action="store_true", default=None,

@@ -305,6 +305,32 @@ def test_clip_target_clips_y_q_to_the_range_of_v_g(seed, clipped, shift):
     np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5, atol=1e-8)
 
 
+@settings(deadline=None, max_examples=30)
+@given(seed=st.integers(0, 2**32 - 1), rows=st.lists(st.booleans(), min_size=B, max_size=B))
+def test_unclipped_terminal_goals_take_eq5_on_their_rows_and_eq6_elsewhere(seed, rows):
+    """With unclipped_terminal_goals, the rows of batch["terminal_goal"] get Eq. 5's targets
+    (a' = argmax Q', y = ... Q'(s', a')) for Q and R, every other row Eq. 6's; the losses
+    are the means over the rows so mixed. Without the option the mask changes nothing."""
+    mask = np.array(rows)
+    batch = make_batch(make_agent(True, seed % 1000), seed)
+    batch["terminal_goal"] = mask
+    eq6 = hand_targets(make_agent(True, seed % 1000), batch, True)
+    eq5 = hand_targets(make_agent(True, seed % 1000), batch, False)
+    agent = make_agent(True, seed % 1000, terminal_goals=0.5, unclipped_terminal_goals=True)
+    rows_, a = np.arange(B), batch["a"]
+    Qs = q64(agent.Q.online, eq6["x"])[rows_, a]
+    Rs = q64(agent.R.online, eq6["x"])[rows_, a]
+    y_q, y_r = np.where(mask, eq5["y_q"], eq6["y_q"]), np.where(mask, eq5["y_r"], eq6["y_r"])
+    losses = agent.update(batch)
+    np.testing.assert_allclose(losses["loss_q"], np.mean((Qs - y_q) ** 2), rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(losses["loss_r"], np.mean(eq6["mask"] * (Rs - y_r) ** 2),
+                               rtol=1e-5, atol=1e-8)
+    plain = make_agent(True, seed % 1000).update(batch)
+    np.testing.assert_allclose(plain["loss_q"], eq6["loss_q"], rtol=1e-5, atol=1e-8)
+    with pytest.raises(ValueError, match="unclipped_terminal_goals needs terminal_goals"):
+        AgentConfig(unclipped_terminal_goals=True)
+
+
 def test_act_on_target_reads_pi_g_and_v_g_from_the_target_networks():
     """With act_on_target, pi_g(s) = argmax_a Q'(s, a, g) and V_g(s) = Q'(s, pi_g(s), g) in
     act, q_values and policy_values (and so in goal episodes, gc_evaluate and the planner);

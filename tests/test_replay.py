@@ -390,6 +390,7 @@ def test_terminal_goals_are_stored_terminal_states_reached_at_termination(p, see
     assert all(tuple(g) in terminal for g in batch["g"][swapped])
     np.testing.assert_array_equal(batch["g"][~swapped], before["g"][~swapped])
     np.testing.assert_array_equal(batch["r_g"][swapped], batch["terminated"][swapped])
+    np.testing.assert_array_equal(batch["terminal_goal"], swapped)  # for Eq. 5 on them
     np.testing.assert_array_equal(batch["r_g"][~swapped], before["r_g"][~swapped])
     for k in ("s", "a", "r", "s2", "terminated"):
         np.testing.assert_array_equal(batch[k], before[k])

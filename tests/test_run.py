@@ -254,7 +254,9 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
     (["--act-on-target"], "act_on_target", True, False),
     (["--batch-size", "128"], "batch_size", 128, 32),
     (["--distance-bins", "40"], "distance_bins", 40, 0),
-    (["--terminal-goals", "0.25"], "terminal_goals", 0.25, 0.0)])
+    (["--terminal-goals", "0.25"], "terminal_goals", 0.25, 0.0),
+    (["--terminal-goals", "0.25", "--unclipped-terminal-goals"], "unclipped_terminal_goals", True,
+     False)])
 def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, paper):
     """--clip-target, --act-on-target, --batch-size, --distance-bins and --terminal-goals:
     beyond the paper, so the paper's
@@ -295,6 +297,7 @@ def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
     (["cartpole", "--batch-size", "0"], "--batch-size must be positive, got 0"),
     (["cartpole", "--distance-bins", "1"], "--distance-bins must be 0 or at least 2, got 1"),
     (["cartpole", "--terminal-goals", "1.5"], "--terminal-goals must lie in [0, 1]"),
+    (["cartpole", "--unclipped-terminal-goals"], "--unclipped-terminal-goals needs --terminal-goals P > 0"),
     (["cartpole", "--terminal-waypoints", "-1"], "--terminal-waypoints and --jobs must not be negative"),
     (["cartpole", "--distance-bins", "40", "--clip-target"], "--clip-target clips a scalar y_Q"),
     (["cartpole", "--out", "/proc/not-here"], "is not writable"),
