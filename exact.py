@@ -393,9 +393,9 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
     for name, (exact_values, exact_actions, with_flags, reward_from_values) in VARIANTS.items():
         m = len(WF) if with_flags else n
         exact_pv = {k: x[:m, :m] for k, x in exact_WF.items()}
-        if exact_values:
-            variant_plan, pre = replace(plan, bounds=False), exact_pv  # R* lies within the bounds
-        else:
+        if exact_values:  # R* lies within the bounds, and is R* whatever the run's R
+            variant_plan, pre = replace(plan, bounds=False, reward_from_values=False), exact_pv
+        else:  # the run's plan, with R from V where the variant says
             variant_plan = replace(plan, reward_from_values=True) if reward_from_values else plan
             pre = learned_WF if with_flags else preplanned
         planner = DiagnosticPlanner(agent, WF[:m], reward_range, variant_plan, pre, grid,

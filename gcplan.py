@@ -324,7 +324,8 @@ class Agent:
         cfg.clip_target (beyond the paper): y_Q clipped to [0, gamma], where V_g lies.
         cfg.unclipped_terminal_goals (beyond the paper): the rows of batch["terminal_goal"]
         (`replay.terminal_goals`) by Eq. 5, a' and both targets without the min, whose
-        underestimate compounds over the long way to termination (RESULTS.md).
+        underestimate compounds over the long way to termination (RESULTS.md); without
+        cfg.clipped every row is Eq. 5's already.
         """
         cfg, s, a, r, s2 = self.cfg, batch["s"], batch["a"], batch["r"], batch["s2"]
         B = len(a)

@@ -284,7 +284,8 @@ class Planner:
         return of a segment that does not end the episode on its way, every step paying
         the one reward r. With the terminal states among the waypoints (`terminal`), a
         segment need not end the episode to reach them, so this is R's exact value then
-        (tests/test_exact.py); it lies within the bounds (their lower one if r <= 0)."""
+        (tests/test_exact.py); it lies within the bounds (their lower one if r <= 0).
+        Without a terminal waypoint every backup is then r / (1 - gamma): no plan differs."""
         for r, v in (("R", "V"), ("R_target", "V_target")):
             if r not in pv:
                 continue

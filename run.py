@@ -103,6 +103,12 @@ class Experiment:
                              "negative, --random-goals and --terminal-goals must lie in [0, 1]")
         if self.distance_bins == 1 or self.distance_bins < 0:
             raise ValueError(f"--distance-bins must be 0 or at least 2, got {self.distance_bins}")
+        if self.reward_from_values and not self.terminal_waypoints:
+            raise ValueError("--reward-from-values needs --terminal-waypoints M > 0: without a "
+                             "terminal waypoint every plan is worth r / (1 - gamma) alike")
+        if self.exact and self.terminal_waypoints:
+            raise ValueError("--exact adds the flag to W where a variant says; with "
+                             "--terminal-waypoints W holds it already for every variant")
         if self.unclipped_terminal_goals and (not self.terminal_goals or self.distance_bins):
             raise ValueError("--unclipped-terminal-goals needs --terminal-goals P > 0 and the "
                              "scalar Q (no --distance-bins)")
@@ -211,9 +217,10 @@ def record(results, out, seed, method, step):
 
 
 def evaluate(method, agent, buffer, env, delta, exp, rng):
-    """The evaluation of Sec. 4: returns ({method: metrics}, the waypoints W and which of
-    them are terminal, or None); with --ablation also a `planner:<variant>` entry for
-    every planner of PLANNERS."""
+    """The evaluation of Sec. 4: returns ({method: metrics}, the plan's arrays to save with
+    the agent: the waypoints W, which of them are terminal and whether R is read from V;
+    None for DQN); with --ablation also a `planner:<variant>` entry for every planner of
+    PLANNERS."""
 
     # Exploration (Sec. 5): how many training episodes ended in a terminal state
     # (MountainCar's flag, CartPole's fallen pole); the buffer holds min(buffer_size,
@@ -239,7 +246,8 @@ def evaluate(method, agent, buffer, env, delta, exp, rng):
     if method == "planner":  # every variant with --ablation; else the paper's planner, unless
         # the run shows it already, on the paper's agents (planner_paper)
         names = PLANNERS if exp.ablation else ([] if beyond_paper(exp) else ["paper"])
-        variants.update({f"planner:{k}": PLANNERS[k] for k in names})
+        variants.update({f"planner:{k}": replace(PLANNERS[k], reward_from_values=exp.reward_from_values)
+                         for k in names})
     # One pre-plan for all variants; if they share one cut-off k_max, R, V' and R' only on
     # the pairs that can be selected (pair_values' cutoff), as each variant's own would be.
     cutoffs = {plan.cutoff(agent.cfg.gamma) for plan in variants.values()}
@@ -263,7 +271,8 @@ def evaluate(method, agent, buffer, env, delta, exp, rng):
         results[method].update(decomposition(agent, variants[method], waypoints, buffer.reward_range(),
                                              preplanned, env, seeds, delta,
                                              np.random.default_rng(rng.integers(2**63))))
-    return results, {"waypoints": waypoints, "terminal": terminal}
+    rv = np.array(variants[method].reward_from_values)
+    return results, {"waypoints": waypoints, "terminal": terminal, "reward_from_values": rv}
 
 
 def plan_evaluate(agent, plan, waypoints, reward_range, preplanned, env, seeds, delta,
@@ -890,7 +899,7 @@ def replan_one(task):
 
     path, env_id, variant, episodes = task
     agent, arrays = Agent.load(path)
-    plan = PLANNERS[variant]
+    plan = replace(PLANNERS[variant], reward_from_values=bool(arrays.get("reward_from_values", False)))
     planner, runs, preplan = plan_episodes(
         agent, plan, arrays["waypoints"], tuple(arrays["reward_range"]),
         gym.make(env_id), [10_000 + i for i in range(episodes)], arrays["delta"],
@@ -924,6 +933,10 @@ def _check_agent(path, env):
     delta = arrays.get("delta")
     if delta is None or delta.shape != dims[:1] or not np.all(delta > 0):
         raise ValueError(f"{path}: no positive delta (the reach test's scale) saved with the agent")
+    terminal = arrays.get("terminal")
+    if terminal is not None and (terminal.dtype != bool or terminal.shape != (len(waypoints),)):
+        raise ValueError(f"{path}: the saved terminal mask must mark each of the "
+                         f"{len(waypoints)} waypoints, got {terminal.dtype} {terminal.shape}")
 
 
 def replan(run_dir, episodes=20, jobs=0, step=None):

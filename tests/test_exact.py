@@ -413,7 +413,7 @@ def test_learned_values_with_the_flag_in_w_value_it_at_zero(env, grid, delta, wa
 
 def test_reward_from_values_is_the_return_of_a_segment_that_does_not_terminate(env, grid, delta,
                                                                                waypoints):
-    """Variant "a_flag_rv", PlanConfig.reward_from_values: R = r (1 - V) / (1 - gamma) (and
+    """PlanConfig.reward_from_values (variant "a_flag_rv"): R = r (1 - V) / (1 - gamma) (and
     R' from V') in place of the R-network, with V the networks' own; on exact values that
     R is R* wherever the segment does not end the episode; a reward range with more than
     one reward is refused."""
@@ -452,6 +452,23 @@ def test_the_decomposition_measures_every_variant_and_its_a_is_the_planner(env, 
                                             "switches", "segments_reached")} <= out.keys()
     ref = run.plan_evaluate(agent, DEFAULT_PLAN, W, reward_range, pre, env, seeds, delta)
     assert out["dec_a_return"] == ref["external_return"]
+    # R from V for a_flag_rv alone; the exact variants read R* even when the run's plan
+    # takes R from V (then (a) and a_flag are that plan too)
+    plans = {}
+    real = exact.DiagnosticPlanner.__init__
+    def recorded(self, agent, W, rr, plan, pre, grid, tables, delta, exact_values=False,
+                 exact_actions=False):
+        plans.setdefault(len(plans), (plan.reward_from_values, exact_values))
+        real(self, agent, W, rr, plan, pre, grid, tables, delta, exact_values, exact_actions)
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(exact.DiagnosticPlanner, "__init__", recorded)
+        for run_rv in (False, True):
+            plans.clear()
+            exact.decomposition(agent, replace(DEFAULT_PLAN, reward_from_values=run_rv), W,
+                                reward_range, pre, env, [1], delta, np.random.default_rng(0), flags=3)
+            for (rv, exact_values), (name, spec) in zip(plans.values(), exact.VARIANTS.items()):
+                assert exact_values == spec[0]
+                assert rv == (not exact_values and (spec[3] or run_rv)), name
     assert out["dec_a_value_est"] == pytest.approx(ref["ext_value_est"], rel=1e-6)
     for name in ("a", "d_noflag"):
         assert out[f"dec_{name}_plan_exact"] == pytest.approx(-1 / (1 - GAMMA), abs=1e-3)

@@ -356,11 +356,15 @@ def test_terminal_states_are_the_stored_terminal_next_states_after_every_add(cap
     also once the ring overwrites old transitions; asked twice between adds, the same."""
     rng = np.random.default_rng(seed)
     buf = ReplayBuffer(capacity, 2)
+    slots, nxt = [None] * capacity, 0  # the ring by hand: (s', terminated) per slot
     for T in (min(T, capacity) for T in sizes):
         s2 = rng.normal(size=(T, 2)).astype(np.float32)
         ends = rng.random(T) < 0.3
         buf.add(s2 - 1, np.zeros(T, int), np.zeros(T), np.zeros(T), s2, s2, ends)
-        expect = buf.s2[:len(buf)][buf.terminated[:len(buf)]]
+        for x, end in zip(s2, ends):
+            slots[nxt], nxt = (x, end), (nxt + 1) % capacity
+        expect = np.array([x for slot in slots if slot is not None for x, end in [slot] if end],
+                          np.float32).reshape(-1, 2)
         np.testing.assert_array_equal(buf.terminal_states(), expect)
         np.testing.assert_array_equal(buf.terminal_states(), expect)
 

@@ -221,7 +221,8 @@ def test_terminal_waypoints_join_w_absorbing_for_planner_alone(monkeypatch, tmp_
     monkeypatch.setattr(run, "plan_episode", lambda env_, p, seed: (starts.append(seed),
                                                                     real_episode(env_, p, seed))[1])
     plans = {}
-    for name, exp in (("with", s), ("without", replace(s, terminal_waypoints=0))):
+    without = replace(s, terminal_waypoints=0, reward_from_values=False)
+    for name, exp in (("with", s), ("without", without)):
         for method in ("planner", "planner_paper"):
             built.clear(), starts.clear()
             _, plans[name, method] = run.evaluate(method, agent, buffer, env, delta, exp,
@@ -237,9 +238,22 @@ def test_terminal_waypoints_join_w_absorbing_for_planner_alone(monkeypatch, tmp_
     assert not plans["with", "planner_paper"]["terminal"].any()
     assert not any(plan.reward_from_values for _, plan in plans["with", "planner_paper"]["built"])
     assert plans["with", "planner"]["starts"] == plans["without", "planner"]["starts"]
-    path = tmp_path / "agent.npz"  # saved as the run saves it, so that replan plans alike
-    agent.save(path, waypoints=W, terminal=terminal, delta=delta, reward_range=buffer.reward_range())
-    np.testing.assert_array_equal(Agent.load(path)[1]["terminal"], terminal)
+    # Saved as the run saves it, replan plans as the run did; an agent saved before these
+    # options (no mask, no flag) plans on W alone with the R-network.
+    arrays = dict(delta=delta, reward_range=buffer.reward_range())
+    saved = {k: plans["with", "planner"][k] for k in ("waypoints", "terminal", "reward_from_values")}
+    agent.save(tmp_path / "new.npz", **saved, **arrays)
+    agent.save(tmp_path / "old.npz", waypoints=W, **arrays)
+    for name, want_terminal, want_rv in (("new", terminal, True), ("old", None, False)):
+        built.clear()
+        run._check_agent(str(tmp_path / f"{name}.npz"), env)
+        run.replan_one((str(tmp_path / f"{name}.npz"), "CartPole-v1", run.Experiment.planner, 1))
+        (got_terminal, plan), = built
+        assert plan.reward_from_values == want_rv
+        assert (got_terminal is None) if want_terminal is None else np.array_equal(got_terminal, terminal)
+    agent.save(tmp_path / "bad.npz", waypoints=W, terminal=terminal[:-1], **arrays)
+    with pytest.raises(ValueError, match="the saved terminal mask must mark each of the"):
+        run._check_agent(str(tmp_path / "bad.npz"), env)
 
 
 def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
@@ -298,6 +312,8 @@ def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
     (["cartpole", "--distance-bins", "1"], "--distance-bins must be 0 or at least 2, got 1"),
     (["cartpole", "--terminal-goals", "1.5"], "--terminal-goals must lie in [0, 1]"),
     (["cartpole", "--unclipped-terminal-goals"], "--unclipped-terminal-goals needs --terminal-goals P > 0"),
+    (["cartpole", "--reward-from-values"], "--reward-from-values needs --terminal-waypoints M > 0"),
+    (["mountaincar", "--exact", "--terminal-waypoints", "5"], "with --terminal-waypoints W holds it already"),
     (["cartpole", "--terminal-waypoints", "-1"], "--terminal-waypoints and --jobs must not be negative"),
     (["cartpole", "--distance-bins", "40", "--clip-target"], "--clip-target clips a scalar y_Q"),
     (["cartpole", "--out", "/proc/not-here"], "is not writable"),
