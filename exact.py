@@ -189,9 +189,10 @@ def table_pair_values(grid, tables, S, gamma, horizon=200):
     V = np.where(hit, float(gamma) ** d, 0.0)
     R = np.where(hit, -(1 - V) / (1 - gamma), -1 / (1 - gamma))
     V, R = V.astype(np.float32), R.astype(np.float32)
-    a[is_terminal(S, grid.env)] = 0
+    end = is_terminal(S, grid.env)
+    a[end] = 0
     pv = {"a": a, "V": V, "R": R, "V_target": V.copy(), "R_target": R.copy(), "d": d}
-    return absorbing(pv, is_terminal(S, grid.env))
+    return absorbing(pv, end)
 
 
 def flag_states(grid, n=None, rng=None):

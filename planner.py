@@ -289,11 +289,11 @@ class Planner:
         for r, v in (("R", "V"), ("R_target", "V_target")):
             if r not in pv:
                 continue
-            if self.reward_range is not None:
+            if self.reward is not None:  # within the bounds already: no clip to compute
+                pv[r] = (self.reward * (1 - pv[v]) / (1 - self.gamma)).astype(np.float32)
+            elif self.reward_range is not None:
                 lower, upper = reward_bounds(pv[v], *self.reward_range, self.gamma)
                 np.clip(pv[r], lower, upper, out=pv[r])
-            if self.reward is not None:
-                pv[r] = (self.reward * (1 - pv[v]) / (1 - self.gamma)).astype(np.float32)
         return pv
 
     def usable(self, pv):

@@ -144,9 +144,9 @@ def _swap_goals(batch, pool, p, rng):
     """Each goal of `batch`, with probability p, becomes a state drawn uniformly from pool
     (none if pool is empty), in place; returns the rows swapped and their new goals."""
     swap = np.flatnonzero(rng.random(len(batch["a"])) < p)
-    if len(pool) == 0:
-        swap = swap[:0]
-    g = pool[rng.integers(0, len(pool), size=len(swap))] if len(swap) else pool[:0]
+    if len(swap) == 0 or len(pool) == 0:
+        return swap[:0], pool[:0]
+    g = pool[rng.integers(0, len(pool), size=len(swap))]
     batch["g"][swap] = g
     return swap, g
 
