@@ -289,14 +289,16 @@ class DiagnosticPlanner(Planner):
     executes the segment to s_next with the exact controller instead of pi_{s_next}.
     Both learned: the planner itself. An episode also counts the waypoint switches, and
     the segments chosen: each choice of w_j is followed until w_j is reached or twice
-    the steps predicted at the choice (log_gamma V_{w_j}(s)) have passed.
+    the steps predicted at the choice (log_gamma V_{w_j}(s)) have passed. With `commit`
+    the episode re-plans only when the chosen segment has ended so (reached, or past twice
+    its predicted steps), not at every step: the same W and values under SGM's rule.
     `tables`: D_g (`distances`) of every waypoint, in the order of `waypoints`. A flag
     waypoint is `terminal` (absorbing) for the learned values too, as in the exact model."""
 
     def __init__(self, agent, waypoints, reward_range, plan, preplanned, grid, tables, delta,
-                 exact_values=False, exact_actions=False):
+                 exact_values=False, exact_actions=False, commit=False):
         self.grid, self.tables, self.delta = grid, tables, delta
-        self.exact_values, self.exact_actions = exact_values, exact_actions
+        self.exact_values, self.exact_actions, self.commit = exact_values, exact_actions, commit
         super().__init__(agent, waypoints, reward_range, plan, preplanned=preplanned,
                          terminal=is_terminal(np.asarray(waypoints), grid.env))
 
@@ -319,18 +321,24 @@ class DiagnosticPlanner(Planner):
         self._step = 0
 
     def act(self, s):
-        j, _, pv = self.next_waypoint(s)
         self._follow(s)
-        if j != self.chosen:
-            self.switches += self.chosen is not None
-            V = float(pv["V"][0, j])
-            self.open.append((j, self._step + 2 * np.log(V) / np.log(self.gamma) if V > 0 else np.inf))
-            self.segments += 1
-            self.chosen = j
+        pursuing = self.chosen is not None and self.chosen in (j for j, _ in self.open)
+        if self.commit and pursuing:
+            j, pv = self.chosen, None
+        else:
+            j, _, pv = self.next_waypoint(s)
+            if j != self.chosen or self.commit:  # under commit, a choice after the last ended
+                self.switches += self.chosen is not None and j != self.chosen
+                V = float(pv["V"][0, j])
+                self.open.append((j, self._step + 2 * np.log(V) / np.log(self.gamma) if V > 0 else np.inf))
+                self.segments += 1
+                self.chosen = j
         self._step += 1
         if self.exact_actions:
             return int(exact_action(self.grid, self.tables[j], np.asarray(s)[None])[0][0])
-        return self.agent.act(s, self.W[j]) if self.exact_values else int(pv["a"][0, j])
+        if self.exact_values or pv is None:
+            return self.agent.act(s, self.W[j])
+        return int(pv["a"][0, j])
 
     def _follow(self, s):
         """Close the segments whose waypoint s reaches (counted) or whose deadline passed."""
@@ -353,15 +361,17 @@ def plan_value(planner, s, exact_pv_W, exact_pv_s):
     return float(exact_pv_s["R"][0, j0] + exact_pv_s["V"][0, j0] * u[j0])
 
 
-VARIANTS = {  # name: (values exact, actions exact, flag waypoints in W, R from V)
-    "a": (False, False, False, False),       # the planner: learned values, learned pi_g
-    "a_flag": (False, False, True, False),   # the same with the flag in W: (b)'s W
-    "a_flag_rv": (False, False, True, True),  # and R from the learned V (PlanConfig): is R the fault?
-    "b": (True, False, True, False),         # exact values, learned pi_g
-    "c": (False, True, False, False),        # learned values, the exact controller
-    "c_flag": (False, True, True, False),    # the same with the flag in W: (d)'s W
-    "d": (True, True, True, False),          # both exact: the ceiling of planning with this W
-    "d_noflag": (True, True, False, False),  # the same without the flag in W: is there a path?
+VARIANTS = {  # name: (values exact, actions exact, flag waypoints in W, R from V, commit)
+    "a": (False, False, False, False, False),       # the planner: learned values, learned pi_g
+    "a_flag": (False, False, True, False, False),   # the same with the flag in W: (b)'s W
+    "a_flag_rv": (False, False, True, True, False),  # and R from the learned V (PlanConfig): is R the fault?
+    "b": (True, False, True, False, False),         # exact values, learned pi_g
+    "b_commit": (True, False, True, False, True),   # the same, re-planning only when a segment ends
+    "c": (False, True, False, False, False),        # learned values, the exact controller
+    "c_flag": (False, True, True, False, False),    # the same with the flag in W: (d)'s W
+    "d": (True, True, True, False, False),          # both exact: planning with this W, re-planned every step
+    "d_commit": (True, True, True, False, True),    # the same committed: is re-planning the fault?
+    "d_noflag": (True, True, False, False, False),  # the same without the flag in W: is there a path?
 }
 # Without the flag in W no plan ends the episode, so every plan is worth -1 / (1 - gamma)
 # exactly: (a) against (b) compares two W's; (a_flag) against (b) compares the values.
@@ -391,7 +401,7 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
         starts.append(np.array(env.unwrapped.state, np.float64))
     flag = flag_error(grid, np.array(starts), agent.cfg.gamma)
     out = {"exact_optimal_return": flag["optimal_mean"], "exact_controller_return": flag["realised_mean"]}
-    for name, (exact_values, exact_actions, with_flags, reward_from_values) in VARIANTS.items():
+    for name, (exact_values, exact_actions, with_flags, reward_from_values, commit) in VARIANTS.items():
         m = len(WF) if with_flags else n
         exact_pv = {k: x[:m, :m] for k, x in exact_WF.items()}
         if exact_values:  # R* lies within the bounds, and is R* whatever the run's R
@@ -400,7 +410,7 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
             variant_plan = replace(plan, reward_from_values=True) if reward_from_values else plan
             pre = learned_WF if with_flags else preplanned
         planner = DiagnosticPlanner(agent, WF[:m], reward_range, variant_plan, pre, grid,
-                                    tables[:m], delta, exact_values, exact_actions)
+                                    tables[:m], delta, exact_values, exact_actions, commit)
         runs, stats = [], []
         for seed in seeds:
             s = env.reset(seed=seed)[0]

@@ -519,9 +519,12 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
      [(m, f"dec_{v}_return", f"({v}) {label}") for m in ("planner", "planner_paper") for v, label in (
          ("a", "learned values, learned pi_g"), ("a_flag", "learned values + flag, learned pi_g"),
          ("a_flag_rv", "learned V + flag, R from V, learned pi_g"),
-         ("b", "exact values + flag, learned pi_g"), ("c", "learned values, exact controller"),
+         ("b", "exact values + flag, learned pi_g"),
+         ("b_commit", "exact values + flag, learned pi_g, committed"),
+         ("c", "learned values, exact controller"),
          ("c_flag", "learned values + flag, exact controller"),
          ("d", "exact values + flag, exact controller"),
+         ("d_commit", "exact values + flag, exact controller, committed"),
          ("d_noflag", "exact, exact, no flag in W"))]
      + [("planner", "exact_optimal_return", "optimal (grid)")]),
     ("ablation_return.png", "Planner variants on the same agents (--ablation)",

@@ -457,17 +457,19 @@ def test_the_decomposition_measures_every_variant_and_its_a_is_the_planner(env, 
     plans = {}
     real = exact.DiagnosticPlanner.__init__
     def recorded(self, agent, W, rr, plan, pre, grid, tables, delta, exact_values=False,
-                 exact_actions=False):
-        plans.setdefault(len(plans), (plan.reward_from_values, exact_values))
-        real(self, agent, W, rr, plan, pre, grid, tables, delta, exact_values, exact_actions)
+                 exact_actions=False, commit=False):
+        plans.setdefault(len(plans), (plan.reward_from_values, exact_values, commit))
+        real(self, agent, W, rr, plan, pre, grid, tables, delta, exact_values, exact_actions,
+             commit)
     with pytest.MonkeyPatch.context() as m:
         m.setattr(exact.DiagnosticPlanner, "__init__", recorded)
         for run_rv in (False, True):
             plans.clear()
             exact.decomposition(agent, replace(DEFAULT_PLAN, reward_from_values=run_rv), W,
                                 reward_range, pre, env, [1], delta, np.random.default_rng(0), flags=3)
-            for (rv, exact_values), (name, spec) in zip(plans.values(), exact.VARIANTS.items()):
-                assert exact_values == spec[0]
+            for (rv, exact_values, commit), (name, spec) in zip(plans.values(),
+                                                                 exact.VARIANTS.items()):
+                assert exact_values == spec[0] and commit == spec[4]
                 assert rv == (not exact_values and (spec[3] or run_rv)), name
     assert out["dec_a_value_est"] == pytest.approx(ref["ext_value_est"], rel=1e-6)
     for name in ("a", "d_noflag"):
@@ -491,6 +493,54 @@ def test_the_exact_planners_estimate_is_the_exact_value_of_its_plan(env, grid, d
     assert diag.value(s0) == pytest.approx(value, abs=1e-3)
     ret, _, _ = planner.plan_episode(env, diag, 3)
     assert value > -99 and ret > -200
+
+
+@pytest.mark.parametrize("exact_actions", [True, False])
+def test_a_committed_planner_replans_only_when_its_segment_ends(env, grid, delta, waypoints,
+                                                               exact_actions):
+    """Variants "b_commit", "d_commit": a waypoint w_j chosen at step t0 from s_t0 is pursued
+    (by the exact controller, or by pi_{w_j}) until a state reaches it or the steps since t0
+    exceed twice d*(s_t0, w_j), the steps the exact values predict; only then is the next
+    waypoint chosen, and every choice opens one segment."""
+    agent = small_agent()
+    W = waypoints
+    tables = exact.distances(grid, W, delta)
+    pv = exact.table_pair_values(grid, tables, W, GAMMA)
+    diag = exact.DiagnosticPlanner(agent, W, (-1.0, -1.0), replace(DEFAULT_PLAN, bounds=False),
+                                   pv, grid, tables, delta, exact_values=True,
+                                   exact_actions=exact_actions, commit=True)
+    calls, real = [], diag.next_waypoint
+    def recorded(s):
+        out = real(s)
+        calls.append(out[0])
+        return out
+    diag.next_waypoint = recorded
+    for seed in (3, 4):
+        s, done, t = env.reset(seed=seed)[0], False, 0
+        diag.start_episode()
+        choices, ended = [], True  # (step, state, waypoint) at every call of next_waypoint
+        while not done:
+            n = len(calls)
+            a = diag.act(s)
+            assert (len(calls) == n + 1) == ended and len(calls) <= n + 1
+            if ended:
+                choices.append((t, np.asarray(s, np.float32), calls[-1]))
+            j = choices[-1][2]
+            assert a == (exact.exact_action(grid, tables[j], np.asarray(s)[None])[0][0]
+                         if exact_actions else agent.act(s, W[j]))
+            s, _, terminated, truncated, _ = env.step(a)
+            done, t = terminated or truncated, t + 1
+            # the segment chosen last is still pursued unless s reaches it or it is overdue
+            t0, s0, j = choices[-1]
+            V = float(exact.table_pair_values(grid, tables, s0[None], GAMMA)["V"][0, j])
+            d = np.log(V) / np.log(GAMMA) if V > 0 else np.inf
+            ended = bool(gcplan.reached(np.asarray(s, np.float32), W[j], delta)) or t > t0 + 2 * d
+            if not done:
+                diag._follow(s)  # what act does first; idempotent for the open segments
+                assert (j in [k for k, _ in diag.open]) == (not ended)
+        assert len(choices) < t  # it did commit
+        assert diag.segments == len(choices) >= 1
+        assert choices[0][0] == 0
 
 
 def test_plan_value_follows_the_selection(grid, delta, waypoints):
