@@ -21,6 +21,7 @@ picks the paths that gain most from the rounding to cell centres (optimistic on 
 pairs). The controller's realised return is a true one: a lower bound on the optimum.
 """
 from dataclasses import replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -195,6 +196,35 @@ def table_pair_values(grid, tables, S, gamma, horizon=200):
     return absorbing(pv, end)
 
 
+def ball_pair_values(grid, tables, W, delta, gamma, horizon=200, chunk=64):
+    """table_pair_values of W against W, each segment valued from the worst cell of the
+    reach ball it starts in: d(w_i, w_j) = max over the cells c of ball(w_i) (`ball_cells`)
+    of d*(c, w_j) = 1 + min_a D_{w_j}(next(c, a)). Lemma 1 composes R_{w_j}(w_i) +
+    V_{w_j}(w_i) v(w_j) as if a segment ended at w_i itself; it ends anywhere in w_i's
+    ball, and from the ball's edge the next segment can take several times d*(w_i, w_j)
+    (RESULTS.md). With these values every plan's value is one the grid controller
+    realises on the grid MDP wherever in the ball it arrives (in the simulator, up to the
+    grid's error on long segments). `tables`: D_g of every waypoint."""
+    W = np.asarray(W, np.float64).reshape(-1, 2)
+    end = is_terminal(W, grid.env)
+    # arriving in a flag cell ends the episode, better than any continuation: not the worst
+    balls = [b if e else b[~grid.terminal[b]] for b, e in
+             zip((ball_cells(grid, w, delta) for w in W), end)]
+    pad = max(len(b) for b in balls)  # ragged balls padded with their own first cell
+    cells = np.stack([np.resize(b, pad) for b in balls])
+    d = np.empty((len(W), len(tables)), np.int16)
+    for lo in range(0, len(W), chunk):  # (goals, rows, cells, actions) uint8, chunk rows at a time
+        D = np.asarray(tables)[:, grid.next[cells[lo:lo + chunk]]]
+        d[lo:lo + chunk] = 1 + D.min(3).max(2).T.astype(np.int16)
+    pv = table_pair_values(grid, tables, W, gamma, horizon)
+    hit = d <= horizon
+    V = np.where(hit, float(gamma) ** d, 0.0)
+    R = np.where(hit, -(1 - V) / (1 - gamma), -1 / (1 - gamma))
+    pv.update(V=V.astype(np.float32), R=R.astype(np.float32), d=d)
+    pv.update(V_target=pv["V"].copy(), R_target=pv["R"].copy())
+    return absorbing(pv, end)
+
+
 def flag_states(grid, n=None, rng=None):
     """Terminal waypoints: centres (float32) of the flag cells that a non-terminal cell steps
     into, all of them or `n` drawn without replacement. Add them to W; `exact_pair_values`
@@ -361,17 +391,29 @@ def plan_value(planner, s, exact_pv_W, exact_pv_s):
     return float(exact_pv_s["R"][0, j0] + exact_pv_s["V"][0, j0] * u[j0])
 
 
-VARIANTS = {  # name: (values exact, actions exact, flag waypoints in W, R from V, commit)
-    "a": (False, False, False, False, False),       # the planner: learned values, learned pi_g
-    "a_flag": (False, False, True, False, False),   # the same with the flag in W: (b)'s W
-    "a_flag_rv": (False, False, True, True, False),  # and R from the learned V (PlanConfig): is R the fault?
-    "b": (True, False, True, False, False),         # exact values, learned pi_g
-    "b_commit": (True, False, True, False, True),   # the same, re-planning only when a segment ends
-    "c": (False, True, False, False, False),        # learned values, the exact controller
-    "c_flag": (False, True, True, False, False),    # the same with the flag in W: (d)'s W
-    "d": (True, True, True, False, False),          # both exact: planning with this W, re-planned every step
-    "d_commit": (True, True, True, False, True),    # the same committed: is re-planning the fault?
-    "d_noflag": (True, True, False, False, False),  # the same without the flag in W: is there a path?
+class Variant(NamedTuple):
+    """One variant of the decomposition: which parts are exact, and what W and rule it plans with."""
+    exact_values: bool               # V*, R* (`table_pair_values`) in place of the networks
+    exact_actions: bool              # the exact controller in place of pi_g
+    flag: bool                       # 20 flag states added to W
+    reward_from_values: bool = False  # R = r (1 - V) / (1 - gamma) from the learned V
+    commit: bool = False             # re-plan only when the chosen segment ends
+    ball: bool = False               # W x W valued from the worst cell of each reach ball
+
+
+VARIANTS = {
+    "a": Variant(False, False, False),         # the planner: learned values, learned pi_g
+    "a_flag": Variant(False, False, True),     # the same with the flag in W: (b)'s W
+    "a_flag_rv": Variant(False, False, True, reward_from_values=True),  # is R the fault?
+    "b": Variant(True, False, True),           # exact values, learned pi_g
+    "b_commit": Variant(True, False, True, commit=True),  # re-planning only when a segment ends
+    "b_ball": Variant(True, False, True, ball=True),      # exact values from ball to ball
+    "c": Variant(False, True, False),          # learned values, the exact controller
+    "c_flag": Variant(False, True, True),      # the same with the flag in W: (d)'s W
+    "d": Variant(True, True, True),            # both exact: planning with this W, re-planned every step
+    "d_commit": Variant(True, True, True, commit=True),   # the same committed: is re-planning the fault?
+    "d_ball": Variant(True, True, True, ball=True),       # from ball to ball: Lemma 1 as a bound
+    "d_noflag": Variant(True, True, False),    # the same without the flag in W: is there a path?
 }
 # Without the flag in W no plan ends the episode, so every plan is worth -1 / (1 - gamma)
 # exactly: (a) against (b) compares two W's; (a_flag) against (b) compares the values.
@@ -390,6 +432,7 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
     WF = np.concatenate([W, flag_states(grid, flags, rng)])
     tables = distances(grid, WF, delta)
     exact_WF = table_pair_values(grid, tables, WF, agent.cfg.gamma)
+    ball_WF = ball_pair_values(grid, tables, WF, delta, agent.cfg.gamma)
     # The learned W + F pre-plan, once for every variant with learned values and the flag
     # (the run's `preplanned` holds W's alone); each planner makes the flag rows absorbing.
     learned_WF = pair_values(agent, WF, WF, targets=agent.cfg.clipped,
@@ -401,16 +444,16 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
         starts.append(np.array(env.unwrapped.state, np.float64))
     flag = flag_error(grid, np.array(starts), agent.cfg.gamma)
     out = {"exact_optimal_return": flag["optimal_mean"], "exact_controller_return": flag["realised_mean"]}
-    for name, (exact_values, exact_actions, with_flags, reward_from_values, commit) in VARIANTS.items():
-        m = len(WF) if with_flags else n
-        exact_pv = {k: x[:m, :m] for k, x in exact_WF.items()}
-        if exact_values:  # R* lies within the bounds, and is R* whatever the run's R
+    for name, v in VARIANTS.items():
+        m = len(WF) if v.flag else n
+        exact_pv = {k: x[:m, :m] for k, x in (ball_WF if v.ball else exact_WF).items()}
+        if v.exact_values:  # R* lies within the bounds, and is R* whatever the run's R
             variant_plan, pre = replace(plan, bounds=False, reward_from_values=False), exact_pv
         else:  # the run's plan, with R from V where the variant says
-            variant_plan = replace(plan, reward_from_values=True) if reward_from_values else plan
-            pre = learned_WF if with_flags else preplanned
+            variant_plan = replace(plan, reward_from_values=True) if v.reward_from_values else plan
+            pre = learned_WF if v.flag else preplanned
         planner = DiagnosticPlanner(agent, WF[:m], reward_range, variant_plan, pre, grid,
-                                    tables[:m], delta, exact_values, exact_actions, commit)
+                                    tables[:m], delta, v.exact_values, v.exact_actions, v.commit)
         runs, stats = [], []
         for seed in seeds:
             s = env.reset(seed=seed)[0]

@@ -521,10 +521,12 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
          ("a_flag_rv", "learned V + flag, R from V, learned pi_g"),
          ("b", "exact values + flag, learned pi_g"),
          ("b_commit", "exact values + flag, learned pi_g, committed"),
+         ("b_ball", "exact values ball to ball + flag, learned pi_g"),
          ("c", "learned values, exact controller"),
          ("c_flag", "learned values + flag, exact controller"),
          ("d", "exact values + flag, exact controller"),
          ("d_commit", "exact values + flag, exact controller, committed"),
+         ("d_ball", "exact values ball to ball + flag, exact controller"),
          ("d_noflag", "exact, exact, no flag in W"))]
      + [("planner", "exact_optimal_return", "optimal (grid)")]),
     ("ablation_return.png", "Planner variants on the same agents (--ablation)",

@@ -469,8 +469,8 @@ def test_the_decomposition_measures_every_variant_and_its_a_is_the_planner(env, 
                                 reward_range, pre, env, [1], delta, np.random.default_rng(0), flags=3)
             for (rv, exact_values, commit), (name, spec) in zip(plans.values(),
                                                                  exact.VARIANTS.items()):
-                assert exact_values == spec[0] and commit == spec[4]
-                assert rv == (not exact_values and (spec[3] or run_rv)), name
+                assert exact_values == spec.exact_values and commit == spec.commit
+                assert rv == (not exact_values and (spec.reward_from_values or run_rv)), name
     assert out["dec_a_value_est"] == pytest.approx(ref["ext_value_est"], rel=1e-6)
     for name in ("a", "d_noflag"):
         assert out[f"dec_{name}_plan_exact"] == pytest.approx(-1 / (1 - GAMMA), abs=1e-3)
@@ -541,6 +541,46 @@ def test_a_committed_planner_replans_only_when_its_segment_ends(env, grid, delta
         assert len(choices) < t  # it did commit
         assert diag.segments == len(choices) >= 1
         assert choices[0][0] == 0
+
+
+@pytest.fixture(scope="module")
+def ball_values(grid, delta, waypoints):
+    tables = exact.distances(grid, waypoints, delta)
+    return tables, exact.ball_pair_values(grid, tables, waypoints, delta, GAMMA, chunk=5)
+
+
+@FEW
+@given(i=st.integers(0, 10**6), j=st.integers(0, 10**6), k=st.integers(0, 10**6))
+def test_ball_values_bound_every_arrival_in_the_ball(grid, delta, waypoints, ball_values, i, j, k):
+    """Variants "b_ball", "d_ball": from any non-flag cell c of w_i's reach ball, the grid
+    controller (argmin_a D_{w_j}(next(c, a))) reaches w_j's ball in at most d(w_i, w_j) of
+    `ball_pair_values` steps, and in exactly that many from the ball's worst cell; so a plan
+    composed of these segments is worth no more than the grid realises, wherever each
+    segment arrives (Lemma 1 as a bound). V, R follow d; flag rows are absorbing."""
+    tables, pv = ball_values
+    end = exact.is_terminal(waypoints, grid.env)
+    i, j = i % len(waypoints), j % len(waypoints)
+    if end[i]:
+        assert pv["V"][i].max() == 0 and pv["R"][i].max() == 0
+        return
+    cells = exact.ball_cells(grid, waypoints[i], delta)
+    cells = cells[~grid.terminal[cells]]
+    D = tables[j].astype(np.int64)
+    worst = int(max(1 + D[grid.next[c]].min() for c in cells))
+    assert pv["d"][i, j] == worst
+    c = int(cells[k % len(cells)])
+    steps, start = 0, c
+    while True:  # the grid controller from c: one step, then on until D = 0
+        c = int(grid.next[c][np.argmin(D[grid.next[c]])])
+        steps += 1
+        if D[c] == 0 or steps > 200:
+            break
+    assert steps == 1 + D[grid.next[start]].min() <= pv["d"][i, j] or pv["d"][i, j] > 200
+    if pv["d"][i, j] <= 200:
+        assert pv["V"][i, j] == pytest.approx(GAMMA ** worst, rel=1e-6)
+        assert pv["R"][i, j] == pytest.approx(-(1 - GAMMA ** worst) / (1 - GAMMA), rel=1e-5)
+    else:
+        assert pv["V"][i, j] == 0
 
 
 def test_plan_value_follows_the_selection(grid, delta, waypoints):
