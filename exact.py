@@ -184,13 +184,18 @@ def table_pair_values(grid, tables, S, gamma, horizon=200):
     S = np.asarray(S, np.float64).reshape(-1, 2)
     D = np.asarray(tables)[:, _next_cells(grid, S)]  # (goals, states, actions)
     best = np.argmin(D, 2)
-    a = best.T.astype(np.int64)
     d = 1 + np.take_along_axis(D, best[..., None], 2)[..., 0].T.astype(np.int16)
+    return _pre_plan(best.T.astype(np.int64), d, is_terminal(S, grid.env), gamma, horizon)
+
+
+def _pre_plan(a, d, end, gamma, horizon):
+    """The pre-plan of pair_values' shape from the steps d = d*(S_i, G_j) and the actions a:
+    V = gamma^d, R = -(1 - gamma^d) / (1 - gamma) (reward -1 per step) within `horizon`,
+    else V = 0, R = -1 / (1 - gamma); the rows of the terminal S (`end`) absorbing."""
     hit = d <= horizon
     V = np.where(hit, float(gamma) ** d, 0.0)
     R = np.where(hit, -(1 - V) / (1 - gamma), -1 / (1 - gamma))
     V, R = V.astype(np.float32), R.astype(np.float32)
-    end = is_terminal(S, grid.env)
     a[end] = 0
     pv = {"a": a, "V": V, "R": R, "V_target": V.copy(), "R_target": R.copy(), "d": d}
     return absorbing(pv, end)
@@ -216,13 +221,8 @@ def ball_pair_values(grid, tables, W, delta, gamma, horizon=200, chunk=64):
     for lo in range(0, len(W), chunk):  # (goals, rows, cells, actions) uint8, chunk rows at a time
         D = np.asarray(tables)[:, grid.next[cells[lo:lo + chunk]]]
         d[lo:lo + chunk] = 1 + D.min(3).max(2).T.astype(np.int16)
-    pv = table_pair_values(grid, tables, W, gamma, horizon)
-    hit = d <= horizon
-    V = np.where(hit, float(gamma) ** d, 0.0)
-    R = np.where(hit, -(1 - V) / (1 - gamma), -1 / (1 - gamma))
-    pv.update(V=V.astype(np.float32), R=R.astype(np.float32), d=d)
-    pv.update(V_target=pv["V"].copy(), R_target=pv["R"].copy())
-    return absorbing(pv, end)
+    a = np.argmin(np.asarray(tables)[:, _next_cells(grid, W)], 2).T.astype(np.int64)  # from w_i
+    return _pre_plan(a, d, end, gamma, horizon)
 
 
 def flag_states(grid, n=None, rng=None):
@@ -352,8 +352,7 @@ class DiagnosticPlanner(Planner):
 
     def act(self, s):
         self._follow(s)
-        pursuing = self.chosen is not None and self.chosen in (j for j, _ in self.open)
-        if self.commit and pursuing:
+        if self.commit and any(j == self.chosen for j, _ in self.open):  # still pursued
             j, pv = self.chosen, None
         else:
             j, _, pv = self.next_waypoint(s)
