@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from gcplan import reached, sample_goal
+from gcplan import goal_distance, reached, sample_goal
 from planner import Planner, absorbing, backups, pair_values, plan_step, plan_episode
 
 UNREACHABLE = 255  # D beyond the horizon (distances are uint8; horizon <= 254)
@@ -474,42 +474,73 @@ def decomposition(agent, plan, waypoints, reward_range, preplanned, env, seeds, 
 
 def cartpole_step(env, states, action):
     """CartPole-v1's dynamics (gymnasium's Euler step, its constants read from `env`) for
-    an (n, 4) float64 batch of states and one action: (next states, terminated)."""
+    a (..., 4) float64 batch of states and an action (0 or 1) or an array of them that
+    broadcasts against the batch: (next states (..., 4), terminated (...))."""
     u = env.unwrapped
-    x, x_dot, theta, theta_dot = states.T
-    force = u.force_mag if action == 1 else -u.force_mag
+    x, x_dot, theta, theta_dot = np.moveaxis(states, -1, 0)
+    force = np.where(np.asarray(action) == 1, u.force_mag, -u.force_mag)
     cos, sin = np.cos(theta), np.sin(theta)
     temp = (force + u.polemass_length * theta_dot**2 * sin) / u.total_mass
     theta_acc = (u.gravity * sin - cos * temp) / (u.length * (4.0 / 3.0 - u.masspole * cos**2 / u.total_mass))
     x_acc = temp - u.polemass_length * theta_acc * cos / u.total_mass
-    nxt = np.stack([x + u.tau * x_dot, x_dot + u.tau * x_acc,
-                    theta + u.tau * theta_dot, theta_dot + u.tau * theta_acc], axis=1)
-    terminated = (np.abs(nxt[:, 0]) > u.x_threshold) | (np.abs(nxt[:, 2]) > u.theta_threshold_radians)
+    nxt = np.stack(np.broadcast_arrays(x + u.tau * x_dot, x_dot + u.tau * x_acc,
+                                       theta + u.tau * theta_dot, theta_dot + u.tau * theta_acc), axis=-1)
+    terminated = (np.abs(nxt[..., 0]) > u.x_threshold) | (np.abs(nxt[..., 2]) > u.theta_threshold_radians)
     return nxt, terminated
 
 
-def best_gc_return(env, delta, rng, goals=200, horizon=20, gamma=0.99, d_range=(1.0, 10.0)):
+def reach_search(env, state, g, delta, beam=4096, max_steps=500):
+    """The first step T <= max_steps at which an action sequence from the simulator state
+    `state` (float64) reaches g by the reach test (`gcplan.reached` on the float32
+    observation, counted also on the step that ends the episode, as `gc_evaluate` does).
+
+    Breadth first over both actions at every step: exhaustive while at most `beam` states
+    are alive, then a beam search that keeps the `beam` living states nearest g
+    (`goal_distance`). Returns (T or None, the actions (T,) or None, complete): complete
+    is the last step up to which every action sequence was checked, so gamma^T is the
+    best possible return if T <= complete + 1, and none exists if every sequence ended
+    (the pole fell) by then (complete = max_steps, T None)."""
+    frontier, levels, complete, exhaustive = np.asarray(state, np.float64)[None], [], 0, True
+    for t in range(1, max_steps + 1):
+        n = len(frontier)
+        nxt, ended = cartpole_step(env, frontier[None], np.array([[0], [1]]))
+        nxt, ended = nxt.reshape(-1, 4), ended.reshape(-1)  # row k: action k // n from state k % n
+        distance = goal_distance(nxt.astype(np.float32), g, delta)
+        hit = np.flatnonzero(distance <= 1.0)  # gcplan.reached, its distance kept to rank by
+        if len(hit):
+            k = int(hit[0])
+            actions, p = [k // n], k % n
+            for acts, parents in reversed(levels):  # back to s_0
+                actions.append(int(acts[p]))
+                p = int(parents[p])
+            return t, np.array(actions[::-1]), complete
+        complete = t if exhaustive else complete
+        alive = np.flatnonzero(~ended)
+        if len(alive) == 0:  # every sequence kept has ended: proven unreachable if all were kept
+            return None, None, max_steps if exhaustive else complete
+        if len(alive) > beam:
+            alive, exhaustive = alive[np.argpartition(distance[alive], beam)[:beam]], False
+        levels.append((alive // n, alive % n))
+        frontier = nxt[alive]
+    return None, None, complete
+
+
+def best_gc_return(env, delta, rng, goals=200, beam=4096, gamma=0.99, d_range=(1.0, 10.0)):
     """Beside Fig. 1a: bounds on the best possible goal-conditioned return E[gamma^T] on the
     paper's goals (Sec. 4.1: g = s_0 + d delta z from reset states, as `gc_evaluate` draws
-    them) on CartPole. CartPole is deterministic, so the best closed-loop return is the
-    best open-loop one: for each goal an exhaustive search over all 2^horizon action
-    sequences finds the first step T at which g can be reached. A goal not found counts
-    0 in the lower bound; in the upper bound gamma^(horizon+1), unless every sequence has
-    ended (the pole fell) first, which proves it unreachable. Returns (lower, upper)."""
+    them) on CartPole, over the whole episode. CartPole is deterministic, so the best
+    closed-loop return is the best open-loop one, which `reach_search` looks for: a goal
+    reached at step T counts gamma^T in the lower bound (an action sequence achieves it);
+    in the upper bound gamma^T if no shorter sequence was left unchecked, else
+    gamma^(complete + 1), and 0 if it is proven unreachable. Returns (lower, upper)."""
+    max_steps = env.spec.max_episode_steps
     lower = upper = 0.0
     for _ in range(goals):
         s0, _ = env.reset(seed=int(rng.integers(2**31)))
         g = sample_goal(np.asarray(s0, np.float32), delta, rng, d_range)
-        frontier = np.array(env.unwrapped.state, np.float64)[None]
-        for t in range(1, horizon + 1):  # breadth first: all 2^t action sequences of length t
-            frontier, ended = (np.concatenate(z) for z in zip(*(cartpole_step(env, frontier, a)
-                                                                  for a in (0, 1))))
-            if np.any(reached(frontier.astype(np.float32), g, delta)):
-                lower, upper = lower + gamma**t, upper + gamma**t
-                break
-            frontier = frontier[~ended]
-            if len(frontier) == 0:
-                break
-        else:
-            upper += gamma ** (horizon + 1)
+        T, _, complete = reach_search(env, env.unwrapped.state, g, delta, beam, max_steps)
+        if T is not None:
+            lower += gamma**T
+        if complete < max_steps:
+            upper += gamma ** (T if T is not None and T <= complete + 1 else complete + 1)
     return lower / goals, upper / goals

@@ -152,7 +152,12 @@ def choose_goal(s, buffer, delta, rng, cfg):
 
 def reached(s, g, delta):
     """The reach test 1[ sum_i ((s_i - g_i) / delta_i)^2 <= 1 ], over any leading batch shape."""
-    return np.sum(np.square((np.asarray(s) - g) / delta), axis=-1) <= 1.0
+    return goal_distance(s, g, delta) <= 1.0
+
+
+def goal_distance(s, g, delta):
+    """The reach test's squared distance sum_i ((s_i - g_i) / delta_i)^2 (over the last axis)."""
+    return np.sum(np.square((np.asarray(s) - g) / delta), axis=-1)
 
 
 # ---- the agent (Algorithm 1, update step) -----------------------------------------

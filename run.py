@@ -491,7 +491,7 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
      [("planner", "gc_return", "UVFA with TD3 correction"),
       ("planner_noclip", "gc_return", "UVFA without"),
       ("planner_paper", "gc_return", "UVFA, the paper's setting"),
-      ("planner", "gc_return_best", "best possible, lower bound (exhaustive search, 20 steps)")]),
+      ("planner", "gc_return_best", "best possible, lower bound (search over the whole episode)")]),
     ("external_return.png", "Waypoint-based planning (Fig. 1c/1d)",
      "undiscounted external return",
      [("dqn", "external_return", LABELS["dqn"]),

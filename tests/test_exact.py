@@ -599,48 +599,90 @@ def test_plan_value_follows_the_selection(grid, delta, waypoints):
 
 # ---- CartPole's oracle beside Fig. 1a ---------------------------------------------------
 
-def test_cartpole_step_is_gymnasiums_and_the_search_finds_the_best_open_loop_return():
-    """The vectorized dynamics equal gymnasium's CartPole-v1 step; and on short horizons
-    best_gc_return's lower bound equals the best gamma^T over every action sequence
-    played in the real environment (a brute force through env.step), and its upper bound
-    holds the best of sequences two steps longer."""
-    import itertools
-    from gcplan import reached, sample_goal
+def test_cartpole_step_is_gymnasiums_for_one_action_or_both():
+    """The vectorized dynamics equal gymnasium's CartPole-v1 step, for one action and for
+    both actions at once (an action array broadcast against the batch)."""
     env = gym.make("CartPole-v1")
-    rng = np.random.default_rng(0)
     env.reset(seed=0)
-    for _ in range(20):
-        state = rng.uniform(-0.2, 0.2, 4)
+    states = np.random.default_rng(0).uniform(-0.25, 0.25, (20, 4))
+    both, both_ended = exact.cartpole_step(env, states[None], np.array([[0], [1]]))
+    for i, state in enumerate(states):
         for a in (0, 1):
-            env.unwrapped.state = state.copy()
-            obs, _, terminated, _, _ = env.step(a)
+            env.unwrapped.state, env.unwrapped.steps_beyond_terminated = state.copy(), None
+            _, _, terminated, _, _ = env.step(a)
             mine, ended = exact.cartpole_step(env, state[None], a)
             np.testing.assert_allclose(mine[0], env.unwrapped.state, rtol=1e-12, atol=1e-15)
-            assert bool(ended[0]) == terminated
+            np.testing.assert_array_equal(both[a, i], mine[0])
+            assert bool(ended[0]) == terminated == bool(both_ended[a, i])
+
+
+def _first_reach(env, seed, state, actions, g, delta, ends=False):
+    """The first step at which the action sequence, played in gymnasium from `state` after
+    reset(seed), reaches g (None if it does not before the episode or the sequence ends);
+    with `ends`, also the step at which the episode ended (None if it did not)."""
+    env.reset(seed=seed)
+    env.unwrapped.state = np.array(state)
+    for t, a in enumerate(actions, 1):
+        obs, _, terminated, truncated, _ = env.step(int(a))
+        if gcplan.reached(obs, g, delta):
+            return (t, None) if ends else t
+        if terminated or truncated:
+            return (None, t) if ends else None
+    return (None, None) if ends else None
+
+
+@settings(max_examples=10, deadline=None)
+@given(goal_seed=st.integers(0, 2**31 - 1), beam=st.sampled_from([2, 8, 64]))
+def test_reach_search_is_exhaustive_up_to_complete_and_its_sequence_reaches_the_goal(goal_seed, beam):
+    """reach_search against a brute force over every action sequence played in gymnasium
+    (8 steps): with a beam of 2^8 it finds the first step T* at which any sequence reaches
+    g, or that none does; with a narrower beam every sequence up to `complete` was checked
+    (T = T* if T* <= complete + 1) and T >= T*. Either way its action sequence, replayed in
+    gymnasium, first reaches g exactly at its T: gamma^T is a return some policy achieves."""
+    env, horizon = gym.make("CartPole-v1"), 8
     delta = np.array([0.01, 0.1, 0.01, 0.15], np.float32)
-    horizon, gamma = 6, 0.99
-    found = 0
-    for goal_seed in range(8):
-        best, upper = exact.best_gc_return(env, delta, np.random.default_rng(goal_seed), goals=1,
-                                           horizon=horizon, gamma=gamma, d_range=(0.5, 3.0))
-        g_rng = np.random.default_rng(goal_seed)
-        s0, _ = env.reset(seed=int(g_rng.integers(2**31)))
-        g = sample_goal(np.asarray(s0, np.float32), delta, g_rng, (0.5, 3.0))
-        start = env.unwrapped.state.copy()
-        brute = {horizon: 0.0, horizon + 2: 0.0}
-        for actions in itertools.product((0, 1), repeat=horizon + 2):
-            env.reset(seed=0)
-            env.unwrapped.state = start.copy()
-            for t, a in enumerate(actions, 1):
-                obs, _, terminated, _, _ = env.step(a)
-                if reached(obs, g, delta):
-                    for h in brute:
-                        brute[h] = max(brute[h], gamma**t if t <= h else 0.0)
-                    break
-                if terminated:
-                    break
-        assert best == pytest.approx(brute[horizon], rel=1e-12)
-        assert best <= brute[horizon + 2] <= upper + 1e-12
-        assert upper in (best, gamma ** (horizon + 1))  # found, or not found nor proven unreachable
-        found += brute[horizon] > 0
-    assert 0 < found < 8  # some goals reachable within the horizon, some not
+    rng = np.random.default_rng(goal_seed)
+    seed = int(rng.integers(2**31))
+    s0, _ = env.reset(seed=seed)
+    g = gcplan.sample_goal(np.asarray(s0, np.float32), delta, rng, (0.5, 3.0))
+    start = env.unwrapped.state.copy()
+    firsts, ends = zip(*[_first_reach(env, seed, start, actions, g, delta, ends=True)
+                         for actions in itertools.product((0, 1), repeat=horizon)])
+    best = min((t for t in firsts if t is not None), default=None)  # T* within the horizon
+    # every sequence is kept while at most `beam` prefixes of a length are alive
+    alive = [sum(e is None or e > t for e in ends) // 2 ** (horizon - t) for t in range(horizon + 1)]
+    for width in (2**horizon, beam):
+        T, actions, complete = exact.reach_search(env, start, g, delta, width, max_steps=horizon)
+        if T is not None:
+            assert len(actions) == T and _first_reach(env, seed, start, actions, g, delta) == T
+        dropped = min((t for t in range(horizon + 1) if alive[t] > width), default=horizon)
+        if width == 2**horizon:
+            assert T == best and complete == (horizon if T is None else T - 1)
+        else:
+            assert complete == min(dropped, horizon if T is None else T - 1)
+            assert T is None or (best is not None and T >= best)
+            if best is not None and best <= complete + 1:
+                assert T == best
+
+
+def test_best_gc_return_sums_the_searches_and_a_wider_beam_tightens_it():
+    """best_gc_return's bounds are the mean over the paper's goals of reach_search's
+    gamma^T (below) and of gamma^T where no shorter sequence went unchecked, else
+    gamma^(complete + 1), or 0 where every sequence ended (above); a wider beam keeps
+    more sequences, here raising the lower bound and lowering the upper one."""
+    env = gym.make("CartPole-v1")
+    delta = np.array([0.01, 0.1, 0.01, 0.15], np.float32)
+    gamma, d_range = 0.99, (0.5, 3.0)
+    bounds = {beam: exact.best_gc_return(env, delta, np.random.default_rng(3), goals=6, beam=beam,
+                                         gamma=gamma, d_range=d_range) for beam in (16, 256)}
+    rng, lows, ups = np.random.default_rng(3), [], []
+    for _ in range(6):  # the same goals, one search at a time
+        s0, _ = env.reset(seed=int(rng.integers(2**31)))
+        g = gcplan.sample_goal(np.asarray(s0, np.float32), delta, rng, d_range)
+        T, _, complete = exact.reach_search(env, env.unwrapped.state, g, delta, 16, 500)
+        lows.append(0.0 if T is None else gamma**T)
+        exact_T = T is not None and T <= complete + 1
+        ups.append(0.0 if complete == 500 else gamma ** (T if exact_T else complete + 1))
+    assert bounds[16] == pytest.approx((np.mean(lows), np.mean(ups)), rel=1e-12)
+    assert 0 < bounds[16][0] <= bounds[16][1] and 0 < bounds[256][0] <= bounds[256][1] <= 1
+    assert bounds[256][0] >= bounds[16][0] and bounds[256][1] <= bounds[16][1]
