@@ -542,8 +542,9 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
 
 BAND = "mean over seeds; band: +-1 std, cut to the seeds' min-max"
 
-# Fig. 1a/1b as the paper's text gives them: "the return increases steadily, from about
-# 0.04 to 0.12 for CartPole-v1 and about 0.2 to 0.6 in MountainCar-v0" (drawn beside ours)
+# Fig. 1a/1b as the paper's text gives them (Sec. 4.1): "the return increases steadily,
+# from about 0.04 to 0.12 for CartPole-v1 and about 0.2 to 0.6 in MountainCar-v0" (drawn
+# beside ours)
 PAPER_GC_RETURN = {"CartPole-v1": (0.04, 0.12), "MountainCar-v0": (0.2, 0.6)}
 
 
@@ -618,7 +619,7 @@ def draw_figures(table, out, env_name):
         if name == "gc_return.png" and ENVS[env_name] in PAPER_GC_RETURN:
             first, last = PAPER_GC_RETURN[ENVS[env_name]]
             ax.plot([min(span), max(span)], [first, last], "k:",
-                    label=f"the paper (Sec. 4.3's text): about {first} -> {last} over training")
+                    label=f"the paper (Sec. 4.1's text): about {first} -> {last} over training")
         _save(fig, ax, os.path.join(out, name), f"{ENVS[env_name]}: {title}", "training steps",
               ylabel, dict(fontsize=7, title=BAND, title_fontsize=7))
         written.append(name)
