@@ -98,7 +98,7 @@ def ball_cells(grid, g, delta):
     i1 = np.minimum(grid.index(g + delta), np.array(grid.shape) - 1)
     ix, iv = np.meshgrid(np.arange(i0[0], i1[0] + 1), np.arange(i0[1], i1[1] + 1), indexing="ij")
     cells = (ix * grid.shape[1] + iv).ravel()
-    inside = np.sum(np.square((grid.centres[cells] - g) / delta), -1) <= 1.0
+    inside = reached(grid.centres[cells], g, delta)
     if is_terminal(g, grid.env):
         inside &= grid.terminal[cells]
     return cells[inside]
@@ -491,7 +491,7 @@ def cartpole_step(env, states, action):
 
 def reach_search(env, state, g, delta, beam=4096, max_steps=500):
     """The first step T <= max_steps at which an action sequence from the simulator state
-    `state` (float64) reaches g by the reach test (`gcplan.reached` on the float32
+    `state` (float64) reaches g by the reach test of Sec. 4.1 (`gcplan.reached` on the float32
     observation, counted also on the step that ends the episode, as `gc_evaluate` does).
 
     Breadth first over both actions at every step: exhaustive while at most `beam` states

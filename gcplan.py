@@ -151,12 +151,14 @@ def choose_goal(s, buffer, delta, rng, cfg):
 
 
 def reached(s, g, delta):
-    """The reach test 1[ sum_i ((s_i - g_i) / delta_i)^2 <= 1 ], over any leading batch shape."""
+    """The reach test of Sec. 4.1, 1[ sum_i ((s_i - g_i) / delta_i)^2 <= 1 ], over any leading
+    batch shape."""
     return goal_distance(s, g, delta) <= 1.0
 
 
 def goal_distance(s, g, delta):
-    """The reach test's squared distance sum_i ((s_i - g_i) / delta_i)^2 (over the last axis)."""
+    """The reach test's squared distance sum_i ((s_i - g_i) / delta_i)^2 (Sec. 4.1; over the
+    last axis)."""
     return np.sum(np.square((np.asarray(s) - g) / delta), axis=-1)
 
 
