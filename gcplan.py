@@ -22,7 +22,7 @@ import numpy as np
 
 import mlp
 from mlp import MLP, Adam, polyak
-from replay import random_goals, store_episode, terminal_goals, trajectory_pairs
+from replay import n_step, random_goals, store_episode, terminal_goals, trajectory_pairs
 
 
 @dataclass
@@ -57,6 +57,8 @@ class AgentConfig:
     relative_goals: bool = False        # the UVFA reads (s, g - s) instead of (s, g)
     distance_bins: int = 0              # H > 0: Q(s, a, g) a distribution over the steps to g
                                         # (SoRB's distributional critic); 0: the paper's scalar
+    n_step: int = 1                     # targets over up to n stored steps (`replay.n_step`);
+                                        # 1: the paper's one-step TD (Eq. 4-6)
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else."""
@@ -80,6 +82,11 @@ class AgentConfig:
              f"distance_bins must be 0 or an integer >= 2, got {self.distance_bins!r}"),
             (not self.unclipped_terminal_goals or (self.terminal_goals > 0 and not self.distance_bins),
              "unclipped_terminal_goals needs terminal_goals > 0 and the scalar Q (distance_bins 0)"),
+            (isinstance(self.n_step, int) and not isinstance(self.n_step, bool) and self.n_step >= 1,
+             f"n_step must be an integer >= 1, got {self.n_step!r}"),
+            (not (self.distance_bins and self.n_step > 1),
+             "n_step > 1 shifts a scalar target by m steps; the distribution of T of "
+             "distance_bins is shifted by one"),
             (not (self.distance_bins and self.clip_target),
              "clip_target clips a scalar y_Q; with distance_bins y_Q is a distribution, whose "
              "value lies in [0, gamma] already"),
@@ -329,6 +336,9 @@ class Agent:
         The DQN baseline: g = 0, r in place of gamma r_g, d = terminated, no R.
         An ensemble: a' and pi_g(s) from the members' mean Q, each member's y its own.
         cfg.clip_target (beyond the paper): y_Q clipped to [0, gamma], where V_g lies.
+        cfg.n_step > 1 (beyond the paper): a row carried m steps by `replay.n_step` has its
+        gamma^m in place of each gamma above, r its m steps' discounted return, s' the
+        state after them.
         cfg.unclipped_terminal_goals (beyond the paper): the rows of batch["terminal_goal"]
         (`replay.terminal_goals`) by Eq. 5, a' and both targets without the min, whose
         underestimate compounds over the long way to termination (RESULTS.md); without
@@ -336,13 +346,16 @@ class Agent:
         """
         cfg, s, a, r, s2 = self.cfg, batch["s"], batch["a"], batch["r"], batch["s2"]
         B = len(a)
+        gamma = cfg.gamma  # gamma^m for rows carried m steps (replay.n_step); the paper's m = 1
+        if "steps" in batch:
+            gamma = np.float32(cfg.gamma) ** batch["steps"].astype(np.float32)
         if self.goal_conditioned:
             g, r_g = batch["g"], batch["r_g"]
             done = batch["terminated"] | (r_g == 1)
-            reward_q = cfg.gamma * r_g  # reaching g at step T is worth gamma^T (Sec. 3.2)
+            reward_q = gamma * r_g  # reaching g at step T is worth gamma^T (Sec. 3.2)
         else:
             g, reward_q, done = np.zeros_like(s), r, batch["terminated"]
-        discount = cfg.gamma * (1.0 - done.astype(np.float32))  # gamma (1 - d)
+        discount = gamma * (1.0 - done.astype(np.float32))  # gamma (1 - d)
         # (s, g) and (s', g) in one forward pass of 2B rows: the update is bound by the
         # number of NumPy calls, not by arithmetic.
         x = np.concatenate([self.inputs(s, g), self.inputs(s2, g)])
@@ -481,12 +494,7 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, sta
         rewards.append(r)
         terminals.append(terminated)
         if learn and len(buffer) >= cfg.batch_size:
-            batch = buffer.sample(cfg.batch_size, rng)
-            if cfg.random_goals > 0:
-                random_goals(batch, buffer, cfg.random_goals, rng, reach)
-            if cfg.terminal_goals > 0:
-                terminal_goals(batch, buffer, cfg.terminal_goals, rng)
-            agent.update(batch)
+            agent.update(training_batch(buffer, cfg, rng, reach))
         hit = bool(reach(s, g))
         ended = terminated or truncated
         if hit or ended or (max_steps is not None and len(actions) >= max_steps):
@@ -494,6 +502,22 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, sta
     store_episode(buffer, states, actions, rewards, terminals, g, cfg.her_window, rng, reach,
                   cfg.her_p_keep)
     return len(actions), hit, (s if cfg.chain and hit and not ended else None)
+
+
+def training_batch(buffer, cfg, rng, reach=None):
+    """The minibatch of one update step of Algorithm 1: uniform from the replay buffer,
+    then the options beyond the paper, each off by default: goals from the buffer
+    (`replay.random_goals`), terminal goals (`replay.terminal_goals`), n-step rows
+    (`replay.n_step`, after the goals are final). `reach(s, g)` the reach test; None:
+    the DQN baseline, which has no goals."""
+    batch = buffer.sample(cfg.batch_size, rng)
+    if reach is not None and cfg.random_goals > 0:
+        random_goals(batch, buffer, cfg.random_goals, rng, reach)
+    if reach is not None and cfg.terminal_goals > 0:
+        terminal_goals(batch, buffer, cfg.terminal_goals, rng)
+    if cfg.n_step > 1:
+        n_step(batch, buffer, cfg.n_step, cfg.gamma, reach)
+    return batch
 
 
 def dqn_episode(env, agent, buffer, rng, max_steps=None, learn=True):
@@ -510,7 +534,7 @@ def dqn_episode(env, agent, buffer, rng, max_steps=None, learn=True):
         s2 = np.asarray(s2, np.float32)
         buffer.add(s[None], [a], [r], [0.0], s2[None], zero[None], [terminated])
         if learn and len(buffer) >= cfg.batch_size:
-            agent.update(buffer.sample(cfg.batch_size, rng))
+            agent.update(training_batch(buffer, cfg, rng))
         steps, ret, s = steps + 1, ret + r, s2
         if terminated or truncated or (max_steps is not None and steps >= max_steps):
             return steps, ret

@@ -41,12 +41,14 @@ class ReplayBuffer:
         self._terminal_states = None
 
     def sample(self, batch_size, rng):
-        """A uniform minibatch (with replacement) as a dict of arrays."""
+        """A uniform minibatch (with replacement) as a dict of arrays; `idx` holds the
+        slots the rows came from (for `n_step`)."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         idx = rng.integers(0, self.size, size=batch_size)
         return {"s": self.s[idx], "a": self.a[idx], "r": self.r[idx], "r_g": self.r_g[idx],
-                "s2": self.s2[idx], "g": self.g[idx], "terminated": self.terminated[idx]}
+                "s2": self.s2[idx], "g": self.g[idx], "terminated": self.terminated[idx],
+                "idx": idx}
 
     def reward_range(self):
         """(r_lo, r_hi): the smallest and largest external reward stored so far; a
@@ -149,6 +151,45 @@ def _swap_goals(batch, pool, p, rng):
     g = pool[rng.integers(0, len(pool), size=len(swap))]
     batch["g"][swap] = g
     return swap, g
+
+
+def n_step(batch, buffer, n, gamma, reach=None):
+    """Beyond the paper: n-step targets (Sutton & Barto, Sec. 7.1; Rainbow). Each row i of
+    a minibatch, with its goal g, is carried along its stored trajectory by up to n - 1
+    more stored transitions, and stops after m <= n steps at the first of: g reached
+    (`reach(s', g)`; for the rows of `terminal_goals`, the environment's termination),
+    the environment terminated, the trajectory broken (a reset: the next stored s is not
+    this s'), or the newest stored transition. The row then holds
+
+        r     = sum_{k<m} gamma^k r_{i+k}   the external return of the m steps,
+        s2    = s'_{i+m-1}                  the state the target bootstraps from,
+        r_g   = 1[s'_{i+m-1} reached g],    terminated: the environment's at i+m-1,
+        steps = m,
+
+    so that `Agent.update`'s target is gamma^m r_g + gamma^m (1 - d) Q(s2, a', g) (n = 1: the
+    paper's one step). The later actions are those the data was collected with, not
+    pi_g's: the usual uncorrected n-step bias. `reach` None: the DQN baseline (no goal).
+    In place on `batch` (from `ReplayBuffer.sample`, which gives its `idx`)."""
+    B, idx = len(batch["a"]), batch["idx"]
+    batch["steps"] = np.ones(B, np.int64)
+    age = (idx - (buffer.next - buffer.size)) % buffer.capacity  # 0: the oldest stored
+    terminal_goal = batch.get("terminal_goal", np.zeros(B, bool))
+    going = ~(batch["terminated"] | (batch["r_g"] == 1))
+    for k in range(1, n):  # n is small; every step is vectorized over the batch
+        j = (idx + k) % buffer.capacity
+        going &= (age + k < buffer.size) & np.all(buffer.s[j] == batch["s2"], axis=1)
+        if not going.any():
+            break
+        rows, j = np.flatnonzero(going), j[going]
+        batch["r"][rows] += np.float32(gamma ** k) * buffer.r[j]
+        batch["s2"][rows] = buffer.s2[j]
+        batch["terminated"][rows] = buffer.terminated[j]
+        hit = (np.where(terminal_goal[rows], buffer.terminated[j], reach(buffer.s2[j], batch["g"][rows]))
+               if reach is not None else np.zeros(len(rows), bool))
+        batch["r_g"][rows] = hit
+        batch["steps"][rows] = k + 1
+        going[rows] = ~(hit | buffer.terminated[j])
+    return batch
 
 
 def trajectory_pairs(buffer, ks, n, rng):

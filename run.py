@@ -67,7 +67,8 @@ class Experiment:
     jobs: int = 0                # parallel processes; 0 = number of cores
     waypoints: int = 1000        # N, waypoints sampled from the replay buffer (Sec. 4.2)
     plan_episodes: int = 10      # planner and baseline episodes per evaluation
-    gc_episodes: int = 100       # goal episodes per evaluation of pi_g (Fig. 1a/1b)
+    gc_episodes: int = 500       # goal episodes per evaluation of pi_g (Fig. 1a/1b); with 100
+                                 # one evaluation's std over goal sets is half its mean (RESULTS.md)
     bias: bool = False           # also train planner_noclip (Sec. 4.3)
     hidden: tuple = (400, 300)   # hidden layer widths (Sec. 4.1)
     planner: str = "bounds+cutoff+pessimistic"  # the variant of method `planner` (PLANNERS)
@@ -86,6 +87,7 @@ class Experiment:
     distance_bins: int = 0       # `planner`'s Q as a distribution over T, H bins (SoRB; 0: scalar)
     clip_target: bool = False    # `planner`'s y_Q clipped to [0, gamma] (AgentConfig.clip_target)
     act_on_target: bool = False  # `planner`'s pi_g and V_g read from Q' (AgentConfig.act_on_target)
+    n_step: int = 1              # `planner`'s targets over up to n stored steps (AgentConfig.n_step)
     relative_goals: bool = False  # every UVFA reads (s, g - s): input handling, so both settings
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
     exact: bool = False          # MountainCar: the planner's decomposition against exact values
@@ -94,7 +96,7 @@ class Experiment:
     def __post_init__(self):
         """Refuse settings that would silently mean something else (named as the flags)."""
         for name in ("steps", "eval_every", "waypoints", "plan_episodes", "gc_episodes", "critics",
-                     "batch_size"):
+                     "batch_size", "n_step"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if (min(self.her_window, self.spread, self.jobs, self.terminal_waypoints) < 0
@@ -112,6 +114,8 @@ class Experiment:
         if self.unclipped_terminal_goals and (not self.terminal_goals or self.distance_bins):
             raise ValueError("--unclipped-terminal-goals needs --terminal-goals P > 0 and the "
                              "scalar Q (no --distance-bins)")
+        if self.distance_bins and self.n_step > 1:
+            raise ValueError("--n-step > 1 shifts a scalar target by m steps: not with --distance-bins")
         if self.distance_bins and self.clip_target:
             raise ValueError("--clip-target clips a scalar y_Q: with --distance-bins y_Q is a "
                              "distribution, whose value lies in [0, gamma] already")
@@ -129,7 +133,8 @@ BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
 PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, terminal_goals=0.0,
              unclipped_terminal_goals=False, terminal_waypoints=0, reward_from_values=False,
              spread=0, critics=1,
-             batch_size=32, distance_bins=0, clip_target=False, act_on_target=False, planner="paper")
+             batch_size=32, distance_bins=0, clip_target=False, act_on_target=False, n_step=1,
+             planner="paper")
 
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
@@ -340,7 +345,7 @@ def make_config(exp, method):
                        unclipped_terminal_goals=exp.unclipped_terminal_goals,
                        critics=exp.critics, batch_size=exp.batch_size,
                        distance_bins=exp.distance_bins, clip_target=exp.clip_target,
-                       act_on_target=exp.act_on_target)
+                       act_on_target=exp.act_on_target, n_step=exp.n_step)
 
 
 def plan_config(exp, method):
@@ -781,6 +786,8 @@ def parse_settings(argv):
                    help="`planner`'s y_Q clipped to V_g's range [0, gamma] (beyond the paper)")
     p.add_argument("--act-on-target", action="store_true", default=None,
                    help="`planner`'s pi_g and V_g read from the target networks Q' (beyond the paper)")
+    p.add_argument("--n-step", type=int, help="`planner`'s targets over up to n stored steps "
+                   "(beyond the paper; 1: the paper's one-step TD)")
     p.add_argument("--relative-goals", action="store_true", default=None,
                    help="the UVFAs read (s, g - s) instead of (s, g), in the paper's setting too")
     p.add_argument("--exact", action="store_true", default=None,

@@ -149,8 +149,11 @@ def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_o
                  reward_scale=None):
     """The TD targets and losses of Algorithm 1 / Eq. 4-6, computed from the networks'
     outputs before the update; the goal reward r_g counts gamma r_g (Sec. 3.2's V_g =
-    E[gamma^T]) unless reward_scale says otherwise."""
+    E[gamma^T]) unless reward_scale says otherwise. Rows of an n-step batch (its "steps"
+    m, `replay.n_step`) have gamma^m for gamma."""
     gamma = agent.cfg.gamma
+    if "steps" in batch:
+        gamma = gamma ** batch["steps"].astype(np.float64)
     g = batch["g"] if goal_conditioned else np.zeros_like(batch["s"])
     x = np.concatenate([batch["s"], g], 1)
     x2 = np.concatenate([batch["s2"], g], 1)
@@ -284,6 +287,31 @@ def test_update_losses_random_batches(seed, clipped, terminated, r_g, actions):
     losses = agent.update(batch)
     np.testing.assert_allclose(losses["loss_q"], exp["loss_q"], rtol=1e-5, atol=1e-8)
     np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5, atol=1e-8)
+
+
+@settings(deadline=None, max_examples=40)
+@given(seed=st.integers(0, 2**32 - 1), clipped=st.booleans(), goal_conditioned=st.booleans(),
+       steps=st.lists(st.integers(1, 6), min_size=B, max_size=B))
+def test_n_step_rows_discount_by_gamma_to_the_m(seed, clipped, goal_conditioned, steps):
+    """A row carried m steps (`replay.n_step`: r its m steps' discounted return, s' the state
+    after them) has y_Q = gamma^m r_g + gamma^m (1 - d) min(Q, Q')(s', a', g) and y_R = r +
+    gamma^m (1 - d) min(R, R')(s', a', g); the DQN baseline y = r + gamma^m (1 - d) Q'. With
+    every m = 1 the update is bit for bit the one-step update of a batch without steps."""
+    agent = make_agent(clipped, seed % 1000, goal_conditioned=goal_conditioned)
+    twin = make_agent(clipped, seed % 1000, goal_conditioned=goal_conditioned)
+    batch = dict(make_batch(agent, seed), steps=np.array(steps, np.int64))
+    exp = hand_targets(agent, batch, clipped, goal_conditioned=goal_conditioned)
+    one_step = hand_targets(agent, {k: v for k, v in batch.items() if k != "steps"}, clipped,
+                            goal_conditioned=goal_conditioned)
+    matters = ~batch["terminated"] | (goal_conditioned & (batch["r_g"] == 1))  # gamma^m in y
+    if (batch["steps"][matters] > 1).any():  # gamma in place of gamma^m: another loss
+        assert abs(one_step["loss_q"] - exp["loss_q"]) > 1e-4 * exp["loss_q"]
+    losses = agent.update(batch)
+    for name in losses:
+        np.testing.assert_allclose(losses[name], exp[name], rtol=1e-5, atol=1e-8)
+    if max(steps) == 1:
+        assert twin.update({k: v for k, v in batch.items() if k != "steps"}) == losses
+        np.testing.assert_array_equal(twin.params, agent.params)
 
 
 # ---- beyond the paper: the learner's two options (tests/test_learner.py) ---------------------
@@ -844,7 +872,7 @@ def test_update_refuses_a_diverged_loss_and_leaves_the_networks_alone():
     ("goals", "fronteir"), ("gamma", 1.0), ("gamma", 0.0), ("her_window", 0),
     ("random_goals", 1.5), ("terminal_goals", -0.5), ("epsilon", -0.1), ("batch_size", 0),
     ("lr", 0.0), ("critics", 0),
-    ("critics", 2.0)])
+    ("critics", 2.0), ("n_step", 0), ("n_step", 2.0)])
 def test_config_refuses_values_that_would_silently_mean_something_else(field, value):
     with pytest.raises(ValueError, match=field.split("_")[0]):
         AgentConfig(**{field: value})

@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gcplan import reached
-from replay import (ReplayBuffer, farthest_points, her_goals, random_goals, store_episode,
+from replay import (ReplayBuffer, farthest_points, her_goals, n_step, random_goals, store_episode,
                     terminal_goals, trajectory_pairs)
 
 
@@ -63,7 +63,8 @@ def test_sample_shapes_dtypes_and_only_stored_rows():
     add_tagged(buf, np.arange(1, 5), dim)  # only 4 of 10 slots filled, ids 1..4
     rng = np.random.default_rng(0)
     batch = buf.sample(500, rng)
-    assert set(batch) == {"s", "a", "r", "r_g", "s2", "g", "terminated"}
+    assert set(batch) == {"s", "a", "r", "r_g", "s2", "g", "terminated", "idx"}
+    np.testing.assert_array_equal(batch["s"], buf.s[batch["idx"]])
     for key in ("s", "s2", "g"):
         assert batch[key].shape == (500, dim) and batch[key].dtype == np.float32
     for key in ("r", "r_g"):
@@ -439,3 +440,68 @@ def test_farthest_points_cover_the_set_and_keep_an_isolated_point():
     radius = lambda c: np.max(np.min(np.linalg.norm((cloud[:, None] - c[None]) / scale, axis=2), axis=1))
     best_random = min(radius(cloud[rng.choice(2000, 30, replace=False)]) for _ in range(20))
     assert radius(chosen) <= best_random
+
+
+# ---- n-step rows (beyond the paper) ----------------------------------------------------------
+
+def walked_row(order, buf, i, g, n, gamma, terminal_goal):
+    """One row of `n_step` by a plain walk over the stored transitions in time order
+    (`order`: slots, oldest first), from slot i with goal g: (r, s2, r_g, terminated, m)."""
+    p = order.index(i)
+    r, m = 0.0, 0
+    for k in range(n):
+        if p + k >= len(order):
+            break
+        j = order[p + k]
+        if k > 0 and not np.array_equal(buf.s[j], buf.s2[order[p + k - 1]]):
+            break  # a reset: the trajectory is broken
+        r += gamma ** k * float(buf.r[j])
+        m = k + 1
+        hit = bool(buf.terminated[j]) if terminal_goal else bool(reached(buf.s2[j], g, HALF))
+        if hit or buf.terminated[j]:
+            break
+    j = order[p + m - 1]
+    return r, buf.s2[j], float(hit), bool(buf.terminated[j]), m
+
+
+HALF = np.full(2, 0.5, np.float32)  # on integer states the reach test is equality
+
+
+@settings(deadline=None, max_examples=60)
+@given(capacity=st.integers(4, 30), n=st.integers(1, 6), seed=st.integers(0, 2**32 - 1),
+       episodes=st.lists(st.integers(1, 12), min_size=1, max_size=6))
+def test_n_step_rows_are_the_walk_along_the_stored_trajectory(capacity, n, seed, episodes):
+    """`n_step` against a plain walk: every row carried along its own stored trajectory,
+    across the ring's wrap, stopping at g reached (for terminal-goal rows, at termination),
+    at termination, at a reset and at the newest stored transition; r the discounted
+    external return of the steps taken, s2 the state after them."""
+    rng = np.random.default_rng(seed)
+    buf = ReplayBuffer(capacity, 2)
+    for T in episodes:  # random walks on a 3 x 3 integer grid, one reset per episode
+        states = np.cumsum(rng.integers(-1, 2, size=(T + 1, 2)), axis=0).clip(-1, 1)
+        states = states.astype(np.float32) + (0 if rng.random() < 0.5 else 0.25)
+        terminated = np.zeros(T, bool)
+        terminated[-1] = rng.random() < 0.3
+        T = min(T, capacity)
+        buf.add(states[:T], rng.integers(2, size=T), rng.normal(size=T), np.zeros(T),
+                states[1:T + 1], np.zeros((T, 2)), terminated[-T:])
+    batch = buf.sample(64, rng)
+    batch["g"] = rng.integers(-1, 2, size=(64, 2)).astype(np.float32)
+    batch["r_g"] = reached(batch["s2"], batch["g"], HALF).astype(np.float32)
+    batch["terminal_goal"] = rng.random(64) < 0.3
+    batch["r_g"][batch["terminal_goal"]] = batch["terminated"][batch["terminal_goal"]]
+    order = [int(x) for x in (buf.next - buf.size + np.arange(buf.size)) % capacity]
+    before = {key: value.copy() for key, value in batch.items()}
+    n_step(batch, buf, n, 0.9, lambda s, g: reached(s, g, HALF))
+    for row in range(64):
+        r, s2, r_g, term, m = walked_row(order, buf, int(before["idx"][row]), before["g"][row],
+                                         n, 0.9, before["terminal_goal"][row])
+        assert batch["steps"][row] == m
+        assert batch["r"][row] == pytest.approx(r, rel=1e-5, abs=1e-5)
+        np.testing.assert_array_equal(batch["s2"][row], s2)
+        assert (batch["r_g"][row], batch["terminated"][row]) == (r_g, term)
+    for key in ("s", "a", "g", "idx", "terminal_goal"):  # the row's start and goal stay
+        np.testing.assert_array_equal(batch[key], before[key], err_msg=key)
+    if n == 1:
+        for key in ("r", "s2", "r_g", "terminated"):
+            np.testing.assert_array_equal(batch[key], before[key], err_msg=key)
