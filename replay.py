@@ -5,6 +5,9 @@ environment, `r_g = 1[s' reached g]` the goal-conditioned reward of Sec. 3.2.
 `terminated` is the environment's own termination only: a time-limit truncation is
 stored as non-terminal, because "to maintain the Markovity, when making updates we
 treat terminating transitions due to timeout as non-terminating transitions" (Sec. 4.1).
+
+Beyond the paper, off by default: minibatch goals drawn from the buffer (`random_goals`)
+or from its terminal states (`terminal_goals`), and n-step rows (`n_step`).
 """
 import numpy as np
 
