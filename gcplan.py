@@ -355,7 +355,7 @@ class Agent:
             reward_q = gamma * r_g  # reaching g at step T is worth gamma^T (Sec. 3.2)
         else:
             g, reward_q, done = np.zeros_like(s), r, batch["terminated"]
-        discount = gamma * (1.0 - done.astype(np.float32))  # gamma (1 - d)
+        discount = gamma * (1.0 - done.astype(np.float32))  # gamma^m (1 - d)
         # (s, g) and (s', g) in one forward pass of 2B rows: the update is bound by the
         # number of NumPy calls, not by arithmetic.
         x = np.concatenate([self.inputs(s, g), self.inputs(s2, g)])

@@ -156,6 +156,13 @@ def _swap_goals(batch, pool, p, rng):
     return swap, g
 
 
+def continues(s2, s):
+    """Whether a stored transition starting at s continues, on one trajectory, the one that
+    ended at s2: goal episodes are stored whole, a chained goal episode starts where the
+    last one ended, and a reset starts elsewhere. Exact equality, rows on the last axis."""
+    return np.all(s2 == s, axis=-1)
+
+
 def n_step(batch, buffer, n, gamma, reach=None):
     """Beyond the paper: n-step targets (Sutton & Barto, Sec. 7.1; Rainbow). Each row i of
     a minibatch, with its goal g, is carried along its stored trajectory by up to n - 1
@@ -180,7 +187,7 @@ def n_step(batch, buffer, n, gamma, reach=None):
     going = ~(batch["terminated"] | (batch["r_g"] == 1))
     for k in range(1, n):  # n is small; every step is vectorized over the batch
         j = (idx + k) % buffer.capacity
-        going &= (age + k < buffer.size) & np.all(buffer.s[j] == batch["s2"], axis=1)
+        going &= (age + k < buffer.size) & continues(batch["s2"], buffer.s[j])
         if not going.any():
             break
         rows, j = np.flatnonzero(going), j[going]
@@ -203,7 +210,7 @@ def trajectory_pairs(buffer, ks, n, rng):
     chained goal episode starts where the last one ended); a reset breaks the trajectory.
     Returns {k: (m, 2) array}; the trajectories are found once for all k."""
     order = (buffer.next - buffer.size + np.arange(buffer.size)) % buffer.capacity
-    linked = np.all(buffer.s2[order[:-1]] == buffer.s[order[1:]], axis=1)
+    linked = continues(buffer.s2[order[:-1]], buffer.s[order[1:]])
     trajectory = np.concatenate([[0], np.cumsum(~linked)])
     pairs = {}
     for k in ks:
