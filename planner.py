@@ -162,6 +162,8 @@ class PlanConfig:
     max_segment: int = None        # k_max: only the pairs with V >= gamma^k_max are usable
     pessimistic: bool = False      # select and evaluate by the lowest backup of Q/Q', R/R'
     k_nearest: int = None          # of each waypoint's usable pairs keep the k nearest (SGM)
+    near_fallback: bool = False    # a row with no usable pair keeps those within k_max of its nearest
+    dead_ends: bool = False        # a waypoint with no usable pair is valued at the lowest return
     deadline_factor: float = None  # m: an edge fails unreached at m x its predicted steps (SGM)
     commit: bool = False           # follow a chosen waypoint until reached or its deadline (SGM)
     reward_from_values: bool = False  # R = r (1 - V) / (1 - gamma) for the one reward r, not R's net
@@ -176,6 +178,11 @@ class PlanConfig:
                                                and self.max_segment is not None):
             raise ValueError(f"k_nearest must be None or an integer >= 1, with max_segment set, "
                              f"got {self.k_nearest}")
+        if self.near_fallback and self.max_segment is None:
+            raise ValueError("near_fallback needs max_segment: it widens the cut-off k_max")
+        if self.dead_ends and (self.max_segment is None or not self.bounds):
+            raise ValueError("dead_ends needs max_segment (which pairs are usable) and bounds "
+                             "(the reward range, for the lowest return)")
         m = self.deadline_factor
         if m is not None and not (isinstance(m, (int, float)) and m > 0 and np.isfinite(m)):
             raise ValueError(f"deadline_factor must be None or a number > 0, got {m}")
@@ -213,7 +220,10 @@ class Planner:
     trained with Eq. 6's clipped target (`clipped`) plans by Eq. 7 unless `pessimistic`,
     one without by Eq. 3; solver="policy" solves step 4 by policy iteration;
     without `bounds` no step 2, without `max_segment` every pair is usable, `k_nearest`
-    keeps the k nearest of each row's usable pairs. `preplanned`: step 1 done already
+    keeps the k nearest of each row's usable pairs, `near_fallback` keeps a row without
+    usable pairs only those within k_max of its nearest, `dead_ends` values the waypoints
+    whose rows have no usable pair at the lowest return (`dead_ends`, after step 2; the
+    mask is `dead`). `preplanned`: step 1 done already
     (`pair_values(agent, W, W)` with targets, holding every pair this planner reads),
     shared between variants; `all_pairs`: every network on every pair, as a reference.
     `terminal` (beyond the paper): which waypoints are terminal states, e.g. MountainCar's
@@ -256,10 +266,18 @@ class Planner:
                     raise ValueError("the pre-plan holds R, V' and R' only on the pairs of "
                                      "another cut-off (pair_values' cutoff): this planner "
                                      "would read pairs it lacks")
+        if plan.dead_ends:
+            self.dead = dead_ends(pv, self.cutoff, self.lowest_return(), self.terminal)
         if self.terminal is not None:
             absorbing(pv, self.terminal)
         self._solve(pv)
         self.start_episode()
+
+    def lowest_return(self):
+        """The lowest discounted return from a state that is not terminal that the reward
+        range allows: R's lower bound at V = 0 (`reward_bounds`), r_lo if r_lo > 0 (the
+        episode may end after one step), else r_lo / (1 - gamma) (r_lo forever)."""
+        return float(reward_bounds(0.0, *self.reward_range, self.gamma)[0])
 
     def _states(self, name, S):
         """S as a non-empty (n, state_dim) float32 array of finite states, else a ValueError."""
@@ -298,15 +316,20 @@ class Planner:
 
     def usable(self, pv):
         """Step 3: the usable pairs of the pair values pv (None: every pair), V >= gamma^k_max,
-        a row with none keeping all (`usable_pairs`); with `k_nearest`, of those only the k
-        of largest V in each row, ties kept (SGM: the graph stays sparse where states crowd)."""
+        a row with none keeping all (`usable_pairs`); with `near_fallback` (beyond the paper)
+        such a row keeps only the pairs within k_max steps of its nearest prediction,
+        V >= gamma^k_max max_j V[i, j], not every far waypoint; with `k_nearest`, of those
+        only the k of largest V in each row, ties kept (SGM: the graph stays sparse where
+        states crowd)."""
         if self.cutoff is None:
             return None
-        usable = usable_pairs(pv["V"] >= self.cutoff)
+        V = pv["V"]
+        fallback = V >= self.cutoff * V.max(axis=1, keepdims=True) if self.plan.near_fallback else True
+        usable = usable_pairs(V >= self.cutoff, fallback)
         k = self.plan.k_nearest
         if k is None or k >= usable.shape[1]:
             return usable
-        V = np.where(usable, pv["V"], -np.inf)
+        V = np.where(usable, V, -np.inf)
         kth = np.partition(V, -k, axis=1)[:, [-k]]  # the k-th largest V of each row
         return usable & (V >= kth)
 
@@ -474,6 +497,21 @@ def absorbing(pv, terminal):
         if k in pv:
             pv[k][terminal] = 0.0
     return pv
+
+
+def dead_ends(pv, cutoff, lowest, terminal=None):
+    """Beyond the paper: the waypoints w (rows of the pre-plan pv) with no usable pair,
+    V_{w'}(w) < gamma^k_max for every w' in W (terminal waypoints aside), get V = V' = 0 and
+    R = R' = `lowest`, in place, so that the waypoint DP values them at exactly the lowest
+    return: Eq. 2's max over their row would read only pairs beyond the cut-off, the far
+    distances the cut-off does not trust. Returns the mask of those waypoints."""
+    dead = ~(pv["V"] >= cutoff).any(axis=1)
+    if terminal is not None:
+        dead &= ~terminal
+    for k, value in (("V", 0.0), ("V_target", 0.0), ("R", lowest), ("R_target", lowest)):
+        if k in pv:
+            pv[k][dead] = value
+    return dead
 
 
 def usable_pairs(pairs, fallback=True):

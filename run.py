@@ -153,6 +153,12 @@ PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
                                        solver="policy"),   # + Eq. 7 by policy iteration
     "bounds+cutoff+pessimistic": PlanConfig(bounds=True, max_segment=20,
                                             pessimistic=True),  # + the min selects, too
+    "bounds+cutoff+pessimistic+near": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
+                                                 near_fallback=True),  # + a row without a pair within
+    # k_max keeps those within k_max of its nearest, not every far waypoint
+    "bounds+cutoff+pessimistic+deadends": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
+                                                     dead_ends=True),  # + a waypoint with no
+    # usable pair valued at the lowest return, not by its far pairs
     "bounds+cutoff+pessimistic+knn": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
                                                 k_nearest=10),  # + 10 nearest edges (SGM)
     "bounds+cutoff+pessimistic+cleanup": PlanConfig(bounds=True, max_segment=20, pessimistic=True,

@@ -303,15 +303,27 @@ def test_n_step_rows_discount_by_gamma_to_the_m(seed, clipped, goal_conditioned,
     exp = hand_targets(agent, batch, clipped, goal_conditioned=goal_conditioned)
     one_step = hand_targets(agent, {k: v for k, v in batch.items() if k != "steps"}, clipped,
                             goal_conditioned=goal_conditioned)
-    matters = ~batch["terminated"] | (goal_conditioned & (batch["r_g"] == 1))  # gamma^m in y
-    if (batch["steps"][matters] > 1).any():  # gamma in place of gamma^m: another loss
-        assert abs(one_step["loss_q"] - exp["loss_q"]) > 1e-4 * exp["loss_q"]
     losses = agent.update(batch)
     for name in losses:
         np.testing.assert_allclose(losses[name], exp[name], rtol=1e-5, atol=1e-8)
     if max(steps) == 1:
         assert twin.update({k: v for k, v in batch.items() if k != "steps"}) == losses
         np.testing.assert_array_equal(twin.params, agent.params)
+
+
+@pytest.mark.parametrize("goal_conditioned", [True, False])
+def test_gamma_in_place_of_gamma_to_the_m_is_another_loss(goal_conditioned):
+    """The test above tells gamma^m from gamma: on rows carried 6 steps, the hand loss with
+    gamma differs from the one with gamma^m far beyond the rtol 1e-5 it compares at (on a
+    random draw the two may lie closer, where few rows carry m > 1 into a bootstrap)."""
+    agent = make_agent(True, 3, goal_conditioned=goal_conditioned)
+    batch = dict(make_batch(agent, 3), steps=np.full(B, 6, np.int64))
+    batch["terminated"][:] = False
+    exp = hand_targets(agent, batch, True, goal_conditioned=goal_conditioned)
+    one_step = hand_targets(agent, {k: v for k, v in batch.items() if k != "steps"}, True,
+                            goal_conditioned=goal_conditioned)
+    assert abs(one_step["loss_q"] - exp["loss_q"]) > 1e-3 * exp["loss_q"]
+    np.testing.assert_allclose(agent.update(batch)["loss_q"], exp["loss_q"], rtol=1e-5)
 
 
 # ---- beyond the paper: the learner's two options (tests/test_learner.py) ---------------------
@@ -879,7 +891,8 @@ def test_config_refuses_values_that_would_silently_mean_something_else(field, va
 
 
 @pytest.mark.parametrize("field, value", [("max_segment", 0), ("max_segment", 2.5),
-                                          ("solver", "exact"), ("k_nearest", 5)])
+                                          ("solver", "exact"), ("k_nearest", 5),
+                                          ("near_fallback", True), ("dead_ends", True)])
 def test_plan_config_refuses_values_that_would_silently_mean_something_else(field, value):
     from planner import PlanConfig
     with pytest.raises(ValueError, match=field):

@@ -987,6 +987,88 @@ def test_k_nearest_keeps_the_k_closest_usable_pairs_of_each_row(seed, k):
 
 
 
+@settings(max_examples=60, **SETTINGS)
+@given(seed=st.integers(0, 3), data=st.data())
+def test_near_fallback_keeps_a_row_without_usable_pairs_within_k_max_of_its_nearest(seed, data):
+    """near_fallback changes only the rows with no pair at V >= gamma^k_max: there it keeps
+    exactly the pairs whose predicted steps log_gamma V are at most k_max more than the
+    row's nearest (V >= gamma^k_max max_j V), never none, where the default keeps every
+    pair; the pre-plan solves on those edges. On random V (steps 1-80, k_max 1-30) and on
+    the pair values of a small agent whose rows spread across the cut-off."""
+    agent, W = spread_agent(seed)
+    k_max = data.draw(st.integers(1, 30), label="k_max")
+    base = planner.PlanConfig(bounds=True, max_segment=k_max, pessimistic=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        near = planner.Planner(agent, W, (1.0, 1.0), replace(base, near_fallback=True))
+    steps = data.draw(hnp.arrays(np.float64, (12, 9), elements=st.floats(1, 80)), label="steps")
+    cutoff = agent.cfg.gamma ** k_max
+    for V in (agent.cfg.gamma ** steps.astype(np.float32),
+              planner.pair_values(agent, W, W)["V"]):
+        kept, plain = near.usable({"V": V}), planner.usable_pairs(V >= cutoff)
+        has = (V >= cutoff).any(axis=1)
+        np.testing.assert_array_equal(kept[has], plain[has])
+        assert kept.any(axis=1).all() and np.all(kept <= plain)
+        for row, k in zip(V[~has], kept[~has]):
+            assert k[np.argmax(row)] and np.array_equal(k, row >= cutoff * row.max())
+    projected = near.pairs(W, True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        v = planner.solve(projected["R"], projected["V"], projected["R_target"],
+                          projected["V_target"], usable=near.usable(projected), pessimistic=True)
+    np.testing.assert_array_equal(near.v, v)
+
+
+@settings(max_examples=30, **SETTINGS)
+@given(seed=st.integers(0, 3), k_max=st.integers(5, 40),
+       reward_range=st.sampled_from([(1.0, 1.0), (-1.0, -1.0), (-1.0, 2.0)]),
+       n_terminal=st.integers(0, 3), rng_seed=st.integers(0, 2**32 - 1))
+def test_dead_ends_are_the_waypoints_without_a_usable_pair_valued_at_the_lowest_return(
+        seed, k_max, reward_range, n_terminal, rng_seed):
+    """dead_ends: exactly the waypoints whose rows have no pair at V >= gamma^k_max (terminal
+    waypoints aside, which stay absorbing at 0) are valued at the lowest return the reward
+    range allows from a state that is not terminal (r_lo if r_lo > 0, else r_lo / (1 - gamma)),
+    and the DP plans as on the pre-plan with their rows set by hand to V = V' = 0 and
+    R = R' = that lowest return; no other waypoint's row changes. A waypoint pair with a
+    """
+    agent, W = spread_agent(seed)
+    base = planner.PlanConfig(bounds=True, max_segment=k_max, pessimistic=True)
+    terminal = np.zeros(len(W), bool)
+    terminal[np.random.default_rng(rng_seed).choice(len(W), n_terminal, replace=False)] = True
+    shared = planner.pair_values(agent, W, W, targets=True)
+    r_lo = reward_range[0]
+    lowest = r_lo if r_lo > 0 else r_lo / (1 - agent.cfg.gamma)
+    dead = ~(shared["V"] >= agent.cfg.gamma ** k_max).any(axis=1) & ~terminal
+    by_hand = {k: x.copy() for k, x in shared.items()}
+    for k, value in (("V", 0.0), ("V_target", 0.0), ("R", lowest), ("R_target", lowest)):
+        by_hand[k][dead] = value
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = planner.Planner(agent, W, reward_range, replace(base, dead_ends=True),
+                            preplanned=shared, terminal=terminal)
+        hand = planner.Planner(agent, W, reward_range, base, preplanned=by_hand, terminal=terminal)
+    np.testing.assert_array_equal(p.dead, dead)
+    np.testing.assert_allclose(p.v[dead], lowest, rtol=0, atol=1e-9)
+    assert np.all(p.v[terminal] == 0.0)
+    np.testing.assert_array_equal(p.v, hand.v)
+    s = W[0] + np.float32(0.01)
+    assert p.act(s) == hand.act(s) and p.value(s) == hand.value(s)
+
+
+def test_dead_ends_change_the_plan_of_the_spread_agent():
+    """On the small agent with rows across the cut-off, some waypoints are dead ends and
+    valuing them at the lowest return lowers their values below the default's (a check
+    that the test above is not vacuous on its agents)."""
+    agent, W = spread_agent(0)
+    base = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = planner.Planner(agent, W, (1.0, 1.0), replace(base, dead_ends=True))
+        plain = planner.Planner(agent, W, (1.0, 1.0), base)
+    assert 0 < p.dead.sum() < len(W)
+    assert np.all(p.v[p.dead] == 1.0) and np.all(plain.v[p.dead] > 1.0)
+
+
 # ---- the cleanup of failed edges while acting (SGM) ---------------------------------------
 
 def stuck(p, s, steps):
