@@ -489,28 +489,30 @@ def make_planner(agent, waypoints, reward_range=None, plan=None, delta=None, **k
 
 # ---- beyond the paper: the generalised backup, and the speed tricks ---------------------
 
-def absorbing(pv, terminal):
+def absorbing(pv, terminal, value=0.0):
     """Lemma 1 with nothing after termination: the rows of the terminal states (the
-    boolean mask `terminal` over the rows of pv) get V = R = 0, and V' = R' = 0, in place,
-    so that the waypoint DP values them at 0 and a segment into one is worth its R alone."""
-    for k in ("V", "R", "V_target", "R_target"):
+    boolean mask `terminal` over the rows of pv) get V = V' = 0 and R = R' = `value`
+    (0 for a terminal state), in place, so that the waypoint DP values them at exactly
+    `value` and a segment into one is worth its R alone."""
+    for k in ("V", "V_target"):
         if k in pv:
             pv[k][terminal] = 0.0
+    for k in ("R", "R_target"):
+        if k in pv:
+            pv[k][terminal] = value
     return pv
 
 
 def dead_ends(pv, cutoff, lowest, terminal=None):
     """Beyond the paper: the waypoints w (rows of the pre-plan pv) with no usable pair,
-    V_{w'}(w) < gamma^k_max for every w' in W (terminal waypoints aside), get V = V' = 0 and
-    R = R' = `lowest`, in place, so that the waypoint DP values them at exactly the lowest
-    return: Eq. 2's max over their row would read only pairs beyond the cut-off, the far
-    distances the cut-off does not trust. Returns the mask of those waypoints."""
+    V_{w'}(w) < gamma^k_max for every w' in W (terminal waypoints aside), made `absorbing`
+    at the value `lowest`, in place: Eq. 2's max over their row would read only pairs
+    beyond the cut-off, the far distances the cut-off does not trust. Returns the mask of
+    those waypoints."""
     dead = ~(pv["V"] >= cutoff).any(axis=1)
     if terminal is not None:
         dead &= ~terminal
-    for k, value in (("V", 0.0), ("V_target", 0.0), ("R", lowest), ("R_target", lowest)):
-        if k in pv:
-            pv[k][dead] = value
+    absorbing(pv, dead, lowest)
     return dead
 
 
