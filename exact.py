@@ -338,13 +338,6 @@ class DiagnosticPlanner(Planner):
             return table_pair_values(self.grid, self.tables, S, self.gamma)
         return super().pairs(S, targets)
 
-    def _solve(self, pv):
-        """The pre-plan, and its selection j*(w) for every waypoint: the plan from w."""
-        super()._solve(pv)
-        targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
-        select, evaluate = backups(pv["R"], pv["V"], *targets, self.plan.pessimistic, self.usable(pv))
-        self.selection = plan_step(select, evaluate, self.v)[0]
-
     def start_episode(self):
         super().start_episode()
         self.chosen, self.switches, self.open, self.reached, self.segments = None, 0, [], 0, 0
@@ -544,3 +537,65 @@ def best_gc_return(env, delta, rng, goals=200, beam=4096, gamma=0.99, d_range=(1
         if complete < max_steps:
             upper += gamma ** (T if T is not None and T <= complete + 1 else complete + 1)
     return lower / goals, upper / goals
+
+
+# ---- CartPole: the planner's segments against pi_g on the exact dynamics --------------
+
+def pi_g_segments(env, agent, S, G, delta, max_steps=200):
+    """pi_{G_i} (greedy) run from each simulator state S_i (float64) on CartPole's exact
+    dynamics (`cartpole_step`), all i at once: T_i, the first step whose state reaches
+    G_i (the reach test on the float32 observation, on the falling step too), inf if the
+    pole falls first or max_steps pass; and R_i = sum_{t < end} gamma^t r_t, the return
+    until the segment ends (CartPole pays r = 1 at every step, the falling one too).
+    pi_g's true V_{G_i}(S_i) = E[gamma^T] is then gamma^T_i (0 if unreached), its
+    R_{G_i}(S_i) R_i (when reached, or when the pole falls)."""
+    S, G, gamma = np.array(S, np.float64), np.asarray(G, np.float32), agent.cfg.gamma
+    T, R, alive = np.full(len(S), np.inf), np.zeros(len(S)), np.arange(len(S))
+    for t in range(1, max_steps + 1):
+        if len(alive) == 0:
+            break
+        a, _ = agent.policy_values(agent.inputs(S[alive].astype(np.float32), G[alive]))
+        S[alive], fell = cartpole_step(env, S[alive], a)
+        R[alive] += gamma ** (t - 1)
+        hit = reached(S[alive].astype(np.float32), G[alive], delta)
+        T[alive[hit]] = t
+        alive = alive[~(hit | fell)]
+    return T, R
+
+
+def cartpole_plan_check(agent, plan, waypoints, reward_range, preplanned, env, seeds, delta,
+                        max_steps=200):
+    """Where the planned V(s0) of Sec. 4.3 goes wrong on CartPole, with the exact dynamics:
+    the planner `plan` on W (the run's pre-plan), and for every waypoint w the segment
+    w -> w_j* its DP chose (`Planner.selection`), run by pi_{w_j*} (`pi_g_segments`).
+      exact_seg_reached: the share of waypoints whose chosen segment pi_g reaches;
+      exact_seg_V_ratio, exact_seg_R_ratio: over those segments, the median of the
+        planner's V and R as its backup evaluates them (`Planner.selected`; the
+        pessimistic min(V, V'), min(R, R')) over the true gamma^T and R;
+      exact_plan_value: the mean over the start states (`seeds`) of the plan chosen at
+        s0 valued by Lemma 1 with the true segment values (`plan_value`): the plan's
+        worth executed segment by segment by pi_g, an unreached segment ending it."""
+    planner = Planner(agent, waypoints, reward_range, plan, preplanned=preplanned)
+    W, gamma = planner.W, agent.cfg.gamma
+    T, R = pi_g_segments(env, agent, W, W[planner.selection], delta, max_steps)
+    V = np.where(np.isfinite(T), gamma ** np.where(np.isfinite(T), T, 0.0), 0.0)
+    n, rows = len(W), np.arange(len(W))
+    true_W = {"R": np.zeros((n, n)), "V": np.zeros((n, n))}
+    true_W["R"][rows, planner.selection], true_W["V"][rows, planner.selection] = R, V
+    ok = np.isfinite(T)
+    R_plan, V_plan = (np.asarray(x, np.float64)[ok] for x in planner.selected)
+    values = []
+    for seed in seeds:
+        s = env.reset(seed=seed)[0]
+        j0 = planner.next_waypoint(s)[0]
+        T0, R0 = pi_g_segments(env, agent, np.array(env.unwrapped.state)[None], W[[j0]], delta,
+                               max_steps)
+        true_s = {"R": np.zeros((1, n)), "V": np.zeros((1, n))}
+        true_s["R"][0, j0] = R0[0]
+        true_s["V"][0, j0] = gamma ** T0[0] if np.isfinite(T0[0]) else 0.0
+        values.append(plan_value(planner, s, true_W, true_s))
+    nan = float("nan")
+    return {"exact_seg_reached": float(ok.mean()),
+            "exact_seg_V_ratio": float(np.median(V_plan / V[ok])) if ok.any() else nan,
+            "exact_seg_R_ratio": float(np.median(R_plan / R[ok])) if ok.any() else nan,
+            "exact_plan_value": float(np.mean(values))}

@@ -50,6 +50,7 @@ class AgentConfig:
     random_goals: float = 0.0           # share of minibatch goals drawn uniformly from the buffer
     terminal_goals: float = 0.0         # share of minibatch goals: its terminal s', reached at termination
     unclipped_terminal_goals: bool = False  # their y_Q, y_R by Eq. 5, without Eq. 6's min
+    unclipped_r: bool = False           # y_R from R' alone at Eq. 6's a': no max over R to cancel
     critics: int = 1                    # independent (Q, R) pairs with their targets (SoRB: 3)
     # Beyond the paper, off by default (tests/test_learner.py; not confirmed on CartPole):
     clip_target: bool = False           # y_Q clipped to V_g's range [0, gamma], as HER clips its targets
@@ -82,6 +83,8 @@ class AgentConfig:
              f"distance_bins must be 0 or an integer >= 2, got {self.distance_bins!r}"),
             (not self.unclipped_terminal_goals or (self.terminal_goals > 0 and not self.distance_bins),
              "unclipped_terminal_goals needs terminal_goals > 0 and the scalar Q (distance_bins 0)"),
+            (not self.unclipped_r or self.clipped,
+             "unclipped_r needs clipped (Eq. 6): Eq. 5's y_R reads R' alone already"),
             (isinstance(self.n_step, int) and not isinstance(self.n_step, bool) and self.n_step >= 1,
              f"n_step must be an integer >= 1, got {self.n_step!r}"),
             (not (self.distance_bins and self.n_step > 1),
@@ -339,6 +342,9 @@ class Agent:
         cfg.n_step > 1 (beyond the paper): a row carried m steps by `replay.n_step` has its
         gamma^m in place of each gamma above, r its m steps' discounted return, s' the
         state after them.
+        cfg.unclipped_r (beyond the paper): y_R = r + gamma (1 - d) R'(s', a', g) at Eq. 6's
+        a'. The min cancels the overestimate of a max; a' maximises Q, not R, so R has none,
+        and the min only adds an underestimate that compounds along the segment (RESULTS.md).
         cfg.unclipped_terminal_goals (beyond the paper): the rows of batch["terminal_goal"]
         (`replay.terminal_goals`) by Eq. 5, a' and both targets without the min, whose
         underestimate compounds over the long way to termination (RESULTS.md); without
@@ -380,7 +386,8 @@ class Agent:
             losses = {"loss_q": Q.loss_grad(a, y_Q)}
         if self.goal_conditioned:
             R = Outputs(self.Rs, x)
-            y_R = r + discount * at(clip(R.s2, R.target_s2), a2)
+            clip_r = (lambda online, target: target) if cfg.unclipped_r else clip
+            y_R = r + discount * at(clip_r(R.s2, R.target_s2), a2)
             on_policy = (a == pi[:B]).astype(np.float32)  # 1[a = pi_g(s)]
             losses["loss_r"] = R.loss_grad(a, y_R, on_policy)
         if not all(math.isfinite(loss) for loss in losses.values()):

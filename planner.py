@@ -334,11 +334,20 @@ class Planner:
         return usable & (V >= kth)
 
     def _solve(self, pv):
-        """Step 4: V(w) for every waypoint (`solve`) on the usable pairs of the pre-plan pv."""
+        """Step 4: V(w) for every waypoint (`solve`) on the usable pairs of the pre-plan pv;
+        and the plan from each w, kept for diagnostics (exact.py): its next waypoint
+        j*(w) (`selection`) and that segment's R and V as the backup evaluates them
+        (`selected`: Eq. 3's R, V; Eq. 7's and the pessimistic backup's min(R, R'),
+        min(V, V') where V(w_j*) >= 0)."""
         targets = (pv["R_target"], pv["V_target"]) if self.targets else (None, None)
-        self.v, self.info = solve(pv["R"], pv["V"], *targets, usable=self.usable(pv),
+        usable = self.usable(pv)
+        self.v, self.info = solve(pv["R"], pv["V"], *targets, usable=usable,
                                   solver=self.plan.solver, pessimistic=self.plan.pessimistic,
                                   return_info=True)
+        select, evaluate = backups(pv["R"], pv["V"], *targets, self.plan.pessimistic, usable)
+        self.selection = plan_step(select, evaluate, self.v)[0]
+        segment = _take(evaluate, (np.arange(len(self.v)), self.selection))
+        self.selected = (segment[0], _discounts(segment, self.v, self.selection))
 
     def next_waypoint(self, s, evaluate=False):
         """Steps 5-6: s_next = argmax_{s'} R_{s'}(s) + V_{s'}(s) V(s') over the usable

@@ -43,7 +43,7 @@ import numpy as np
 
 from gcplan import (CALIBRATION_K, Agent, AgentConfig, distance_calibration, dqn_episode,
                     dqn_evaluate, gc_evaluate, goal_episode, goal_scale)
-from exact import best_gc_return, decomposition
+from exact import best_gc_return, cartpole_plan_check, decomposition
 from mlp import atomic_write
 from planner import PlanConfig, make_planner, pair_values, plan_episode
 from replay import ReplayBuffer, farthest_points
@@ -79,6 +79,7 @@ class Experiment:
     random_goals: float = 0.0    # share of `planner`'s minibatch goals drawn from the buffer
     terminal_goals: float = 0.0  # share of `planner`'s minibatch goals from the buffer's terminal s'
     unclipped_terminal_goals: bool = False  # their targets by Eq. 5 (AgentConfig)
+    unclipped_r: bool = False    # `planner`'s y_R from R' alone, no min (AgentConfig.unclipped_r)
     terminal_waypoints: int = 0  # `planner`'s W plus up to this many of them, absorbing
     reward_from_values: bool = False  # `planner`'s R = r (1 - V) / (1 - gamma) (PlanConfig)
     spread: int = 0              # `planner`'s W by farthest-point sampling from this many states
@@ -90,7 +91,8 @@ class Experiment:
     n_step: int = 1              # `planner`'s targets over up to n stored steps (AgentConfig.n_step)
     relative_goals: bool = False  # every UVFA reads (s, g - s): input handling, so both settings
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
-    exact: bool = False          # MountainCar: the planner's decomposition against exact values
+    exact: bool = False          # the planner against exact values: MountainCar's decomposition,
+                                 # CartPole's segments by pi_g on the exact dynamics
     keep_agents: bool = False    # keep every evaluation's agent, not only the last (replan --step)
 
     def __post_init__(self):
@@ -121,8 +123,9 @@ class Experiment:
                              "distribution, whose value lies in [0, gamma] already")
         if self.eval_every > self.steps:
             raise ValueError(f"--eval-every ({self.eval_every}) is larger than --steps ({self.steps})")
-        if self.exact and ENVS[self.env] != "MountainCar-v0":
-            raise ValueError(f"--exact needs MountainCar (its exact references), not {ENVS[self.env]}")
+        if self.exact and ENVS[self.env] not in ("MountainCar-v0", "CartPole-v1"):
+            raise ValueError(f"--exact needs MountainCar or CartPole (their exact references), "
+                             f"not {ENVS[self.env]}")
 
 # `planner` beyond the paper, measured best on CartPole (RESULTS.md): half of the goals
 # frontier goals, goal chaining, a quarter of the minibatch goals drawn from the buffer.
@@ -131,7 +134,7 @@ BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper);
 # --relative-goals is input handling and holds for both settings, so it is not among them.
 PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, terminal_goals=0.0,
-             unclipped_terminal_goals=False, terminal_waypoints=0, reward_from_values=False,
+             unclipped_terminal_goals=False, unclipped_r=False, terminal_waypoints=0, reward_from_values=False,
              spread=0, critics=1,
              batch_size=32, distance_bins=0, clip_target=False, act_on_target=False, n_step=1,
              planner="paper")
@@ -278,7 +281,10 @@ def evaluate(method, agent, buffer, env, delta, exp, rng):
     results[method].update(gc_return=gc_true, gc_value_true=gc_true, gc_value_est=gc_est,
                            train_terminations=terminations,
                            **distance_calibration(agent, buffer, np.random.default_rng(rng.integers(2**63))))
-    if exp.exact:  # beyond the paper: which part of Algorithm 2 fails, against exact values
+    if exp.exact and ENVS[exp.env] == "CartPole-v1":  # beyond the paper: where V(s0) goes wrong
+        results[method].update(cartpole_plan_check(agent, variants[method], waypoints,
+                                                   buffer.reward_range(), preplanned, env, seeds, delta))
+    elif exp.exact:  # beyond the paper: which part of Algorithm 2 fails, against exact values
         results[method].update(decomposition(agent, variants[method], waypoints, buffer.reward_range(),
                                              preplanned, env, seeds, delta,
                                              np.random.default_rng(rng.integers(2**63))))
@@ -349,6 +355,7 @@ def make_config(exp, method):
                        her_window=exp.her_window or None, random_goals=exp.random_goals,
                        terminal_goals=exp.terminal_goals,
                        unclipped_terminal_goals=exp.unclipped_terminal_goals,
+                       unclipped_r=exp.unclipped_r and method != "planner_noclip",
                        critics=exp.critics, batch_size=exp.batch_size,
                        distance_bins=exp.distance_bins, clip_target=exp.clip_target,
                        act_on_target=exp.act_on_target, n_step=exp.n_step)
@@ -540,6 +547,11 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
          ("d_ball", "exact values ball to ball + flag, exact controller"),
          ("d_noflag", "exact, exact, no flag in W"))]
      + [("planner", "exact_optimal_return", "optimal (grid)")]),
+    ("plan_check.png", "CartPole: the planned V(s0) against its plan's exact value (--exact)",
+     "discounted external return",
+     [("planner", "ext_value_est", "planned V(s0)"),
+      ("planner", "exact_plan_value", "its plan, each segment run by pi_g on the exact dynamics"),
+      ("planner", "ext_value_true", "realised, re-planning at every step")]),
     ("ablation_return.png", "Planner variants on the same agents (--ablation)",
      "undiscounted external return",
      [("dqn", "external_return", LABELS["dqn"])]
@@ -775,6 +787,8 @@ def parse_settings(argv):
                    "drawn from the buffer's terminal states (the paper: 0)")
     p.add_argument("--unclipped-terminal-goals", action="store_true", default=None,
                    help="the terminal goals' targets by Eq. 5, without Eq. 6's min")
+    p.add_argument("--unclipped-r", action="store_true", default=None,
+                   help="`planner`'s y_R from R' alone at Eq. 6's a', without the min (the paper: off)")
     p.add_argument("--terminal-waypoints", type=int, help="`planner`'s W plus up to this many of "
                    "the buffer's terminal states, valued 0 (the paper: 0)")
     p.add_argument("--reward-from-values", action="store_true", default=None,
@@ -797,8 +811,9 @@ def parse_settings(argv):
     p.add_argument("--relative-goals", action="store_true", default=None,
                    help="the UVFAs read (s, g - s) instead of (s, g), in the paper's setting too")
     p.add_argument("--exact", action="store_true", default=None,
-                   help="MountainCar: at every evaluation, the planner's decomposition against "
-                        "exact distances (exact.py; about a minute per evaluation)")
+                   help="at every evaluation, the planner against exact references (exact.py): "
+                        "MountainCar's decomposition (about a minute per evaluation), CartPole's "
+                        "chosen segments run by pi_g on the exact dynamics")
     p.add_argument("--keep-agents", action="store_true", default=None,
                    help="keep every evaluation's planner agents, to plan again on any of them "
                         "(replan --step)")

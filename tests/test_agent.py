@@ -146,11 +146,12 @@ def make_batch(agent, seed):
 
 
 def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_on_policy=True,
-                 reward_scale=None):
+                 reward_scale=None, clipped_r=None):
     """The TD targets and losses of Algorithm 1 / Eq. 4-6, computed from the networks'
     outputs before the update; the goal reward r_g counts gamma r_g (Sec. 3.2's V_g =
     E[gamma^T]) unless reward_scale says otherwise. Rows of an n-step batch (its "steps"
-    m, `replay.n_step`) have gamma^m for gamma."""
+    m, `replay.n_step`) have gamma^m for gamma. clipped_r=False: y_R from R' alone at
+    Eq. 6's a' (AgentConfig.unclipped_r); default: as `clipped`."""
     gamma = agent.cfg.gamma
     if "steps" in batch:
         gamma = gamma ** batch["steps"].astype(np.float64)
@@ -175,7 +176,8 @@ def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_o
     out = {"x": x, "y_q": y_q, "loss_q": np.mean((Qs[rows, a] - y_q) ** 2)}
     if goal_conditioned:
         Rs, Rn, Rt = q64(agent.R.online, x), q64(agent.R.online, x2), q64(agent.R.target, x2)
-        boot_r = np.minimum(Rn[rows, a1], Rt[rows, a1]) if clipped else Rt[rows, a1]
+        clipped_r = clipped if clipped_r is None else clipped_r
+        boot_r = np.minimum(Rn[rows, a1], Rt[rows, a1]) if clipped_r else Rt[rows, a1]
         y_r = batch["r"].astype(np.float64) + cont * boot_r
         mask = (a == np.argmax(Qs, axis=1)).astype(np.float64)
         if not mask_on_policy:
@@ -369,6 +371,34 @@ def test_unclipped_terminal_goals_take_eq5_on_their_rows_and_eq6_elsewhere(seed,
     np.testing.assert_allclose(plain["loss_q"], eq6["loss_q"], rtol=1e-5, atol=1e-8)
     with pytest.raises(ValueError, match="unclipped_terminal_goals needs terminal_goals"):
         AgentConfig(unclipped_terminal_goals=True)
+
+
+@settings(deadline=None, max_examples=30)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_unclipped_r_reads_r_target_alone_and_leaves_q_as_eq6(seed):
+    """With unclipped_r, y_R = r + gamma (1 - d) R'(s', a', g) at Eq. 6's a' = argmax_b
+    Q(s', b, g), and y_Q stays Eq. 6's."""
+    batch = make_batch(make_agent(True, seed % 1000), seed)
+    eq6 = hand_targets(make_agent(True, seed % 1000), batch, True)
+    eq5 = hand_targets(make_agent(True, seed % 1000), batch, False)
+    want = hand_targets(make_agent(True, seed % 1000), batch, True, clipped_r=False)
+    np.testing.assert_array_equal(want["y_q"], eq6["y_q"])
+    losses = make_agent(True, seed % 1000, unclipped_r=True).update(batch)
+    np.testing.assert_allclose(losses["loss_q"], eq6["loss_q"], rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(losses["loss_r"], want["loss_r"], rtol=1e-5, atol=1e-8)
+    with pytest.raises(ValueError, match="unclipped_r needs clipped"):
+        AgentConfig(clipped=False, unclipped_r=True)
+
+
+def test_unclipped_r_is_neither_eq6_nor_eq5():
+    """The premise of the test above: on its batches y_R from R' alone at Eq. 6's a' gives
+    another loss than Eq. 6's min and than Eq. 5's a' (seed 3; on some draws the min
+    picks R' on every on-policy row, or Q' picks Eq. 6's a')."""
+    batch = make_batch(make_agent(True, 3), 3)
+    want = hand_targets(make_agent(True, 3), batch, True, clipped_r=False)["loss_r"]
+    for clipped in (True, False):
+        other = hand_targets(make_agent(True, 3), batch, clipped)["loss_r"]
+        assert abs(other - want) > 1e-3 * want
 
 
 def test_act_on_target_reads_pi_g_and_v_g_from_the_target_networks():

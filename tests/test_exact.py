@@ -686,3 +686,97 @@ def test_best_gc_return_sums_the_searches_and_a_wider_beam_tightens_it():
     assert bounds[16] == pytest.approx((np.mean(lows), np.mean(ups)), rel=1e-12)
     assert 0 < bounds[16][0] <= bounds[16][1] and 0 < bounds[256][0] <= bounds[256][1] <= 1
     assert bounds[256][0] >= bounds[16][0] and bounds[256][1] <= bounds[16][1]
+
+
+# ---- CartPole: the planner's segments against pi_g on the exact dynamics ----------------
+
+class BangBang:
+    """A goal-conditioned policy without matrix products (so that no BLAS kernel or batch
+    shape can change an action): push towards the side the pole falls to, biased towards
+    the goal's cart position; pi_g_segments reads only `inputs`, `policy_values` and cfg."""
+    cfg = gcplan.AgentConfig(hidden=(1,))
+
+    def inputs(self, s, g):
+        return np.concatenate([s, g], axis=-1)
+
+    def policy_values(self, x):
+        s, g = x[:, :4], x[:, 4:]
+        push = s[:, 2] + 0.5 * s[:, 3] + 0.05 * s[:, 1] - 0.02 * (g[:, 0] - s[:, 0])
+        return (push > 0).astype(np.int64), np.zeros(len(x), np.float32)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), max_steps=st.integers(1, 60))
+def test_pi_g_segments_are_gymnasium_episodes_of_pi_g(seed, max_steps):
+    """pi_g_segments against pi_g played in gymnasium one state at a time: T is the first
+    step whose observation reaches g (inf if the pole falls first or max_steps pass), R the
+    discounted sum of gymnasium's rewards up to that step, the fall or max_steps."""
+    env, agent = gym.make("CartPole-v1"), BangBang()
+    delta = np.array([0.3, 0.6, 0.08, 0.6], np.float32)
+    rng = np.random.default_rng(seed)
+    S = rng.uniform([-2, -1, -0.2, -2], [2, 1, 0.2, 2], (12, 4))
+    G = (S + rng.normal(0, 1, S.shape) * [0.3, 0.5, 0.03, 0.5]).astype(np.float32)
+    T, R = exact.pi_g_segments(env, agent, S, G, delta, max_steps)
+    assert_gymnasium_episodes(env, agent, S, G, delta, max_steps, T, R)
+
+
+def test_pi_g_segments_reach_some_goals_and_miss_others():
+    """The premise of the test above: its draws hold both kinds of segment, and falls (seed 1)."""
+    rng = np.random.default_rng(1)
+    S = rng.uniform([-2, -1, -0.2, -2], [2, 1, 0.2, 2], (12, 4))
+    G = (S + rng.normal(0, 1, S.shape) * [0.3, 0.5, 0.03, 0.5]).astype(np.float32)
+    T, R = exact.pi_g_segments(gym.make("CartPole-v1"), BangBang(), S, G,
+                               np.array([0.3, 0.6, 0.08, 0.6], np.float32), 60)
+    assert np.sum(np.isfinite(T) & (T > 1)) >= 2 and np.isinf(T).any()
+    assert np.any(np.isinf(T) & (R < (1 - GAMMA**60) / (1 - GAMMA) - 1e-9))  # a pole fell
+
+
+def assert_gymnasium_episodes(env, agent, S, G, delta, max_steps, T, R):
+    for s, g, t_mine, r_mine in zip(S, G, T, R):
+        env.reset(seed=0)
+        env.unwrapped.state = s.copy()
+        obs, t_gym, ret = np.asarray(s, np.float32), np.inf, 0.0
+        for t in range(1, max_steps + 1):
+            a = agent.policy_values(agent.inputs(obs[None], g[None]))[0][0]
+            obs, r, terminated, _, _ = env.step(int(a))
+            ret += GAMMA ** (t - 1) * r
+            if gcplan.reached(obs, g, delta):
+                t_gym = t
+                break
+            if terminated:
+                break
+        assert t_mine == t_gym
+        assert r_mine == pytest.approx(ret, rel=1e-12)
+
+
+def test_the_plan_check_values_the_chosen_plan_by_its_segments_run_by_pi_g():
+    """cartpole_plan_check: the segments w -> w_j* of the planner's selection run by
+    pi_g_segments; its plan value is Lemma 1 on their true values, here iterated along
+    the selection instead of solved, from s0's choice; its ratios the medians of the
+    planner's evaluated segment values over the reached segments' true ones."""
+    env = gym.make("CartPole-v1")
+    agent = gcplan.Agent(4, 2, gcplan.AgentConfig(hidden=(16,)), np.random.default_rng(1))
+    rng = np.random.default_rng(2)
+    W = rng.uniform([-0.5, -0.5, -0.1, -0.5], [0.5, 0.5, 0.1, 0.5], (40, 4)).astype(np.float32)
+    delta = np.array([0.3, 0.6, 0.08, 0.6], np.float32)
+    plan, reward_range, seeds = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True), (1.0, 1.0), [5, 6]
+    pre = planner.pair_values(agent, W, W, cutoff=plan.cutoff(GAMMA))
+    out = exact.cartpole_plan_check(agent, plan, W, reward_range, pre, env, seeds, delta)
+    p = planner.Planner(agent, W, reward_range, plan, preplanned=pre)
+    T, R = exact.pi_g_segments(env, agent, W, W[p.selection], delta)
+    V = np.where(np.isfinite(T), GAMMA ** np.minimum(T, 1e9), 0.0)
+    ok = np.isfinite(T)
+    assert 0 < ok.sum() < len(W)  # some chosen segments reached, not all
+    assert out["exact_seg_reached"] == ok.mean()
+    assert out["exact_seg_V_ratio"] == pytest.approx(np.median(p.selected[1][ok] / V[ok]), rel=1e-12)
+    assert out["exact_seg_R_ratio"] == pytest.approx(np.median(p.selected[0][ok] / R[ok]), rel=1e-12)
+    u = np.zeros(len(W))
+    for _ in range(5000):  # u = R + V u[j*], V <= gamma
+        u = R + V * u[p.selection]
+    values = []
+    for seed in seeds:
+        s = env.reset(seed=seed)[0]
+        j0 = p.next_waypoint(s)[0]
+        T0, R0 = exact.pi_g_segments(env, agent, np.array(env.unwrapped.state)[None], W[[j0]], delta)
+        values.append(R0[0] + (GAMMA ** T0[0] if np.isfinite(T0[0]) else 0.0) * u[j0])
+    assert out["exact_plan_value"] == pytest.approx(np.mean(values), rel=1e-9)

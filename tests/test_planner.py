@@ -1069,6 +1069,36 @@ def test_dead_ends_change_the_plan_of_the_spread_agent():
     assert np.all(p.v[p.dead] == 1.0) and np.all(plain.v[p.dead] > 1.0)
 
 
+@pytest.mark.parametrize("plan", [
+    planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True),
+    planner.PlanConfig(bounds=True, max_segment=20),
+    planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True, dead_ends=True)])
+def test_the_selection_is_the_dp_argmax_and_selected_its_evaluated_segment(plan):
+    """Planner.selection is j*(w) = argmax of the selecting backup at V(w') over the usable
+    pairs, and Planner.selected that segment's R and V as the evaluating backup reads them
+    (V(w) >= 0 here): at the DP's fixed point V(w) = R + V V(w_j*) within its tolerance.
+    Pessimistic: min(R, R'), min(V, V') select and evaluate; Eq. 7: R, V select, the mins
+    evaluate."""
+    agent, W = spread_agent(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        p = planner.Planner(agent, W, (1.0, 1.0), plan)
+    pv = p.pairs(W, True)
+    if plan.dead_ends:
+        planner.dead_ends(pv, p.cutoff, p.lowest_return())
+    usable = p.usable(pv)
+    R_lo, V_lo = np.minimum(pv["R"], pv["R_target"]), np.minimum(pv["V"], pv["V_target"])
+    R_sel, V_sel = (R_lo, V_lo) if plan.pessimistic else (pv["R"], pv["V"])
+    scores = np.where(usable, R_sel + V_sel * p.v, -np.inf)
+    rows = np.arange(len(W))
+    assert np.all(p.v >= 0)
+    np.testing.assert_array_equal(scores[rows, p.selection], scores.max(axis=1))
+    np.testing.assert_array_equal(p.selected[0], R_lo[rows, p.selection])
+    np.testing.assert_array_equal(p.selected[1], V_lo[rows, p.selection])
+    assert p.info["converged"]
+    np.testing.assert_allclose(p.selected[0] + p.selected[1] * p.v[p.selection], p.v, atol=1e-5)
+
+
 # ---- the cleanup of failed edges while acting (SGM) ---------------------------------------
 
 def stuck(p, s, steps):

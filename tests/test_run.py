@@ -270,9 +270,11 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
     (["--distance-bins", "40"], "distance_bins", 40, 0),
     (["--terminal-goals", "0.25"], "terminal_goals", 0.25, 0.0),
     (["--terminal-goals", "0.25", "--unclipped-terminal-goals"], "unclipped_terminal_goals", True,
-     False)])
+     False),
+    (["--unclipped-r"], "unclipped_r", True, False)])
 def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, paper):
-    """--clip-target, --act-on-target, --batch-size, --distance-bins and --terminal-goals:
+    """--clip-target, --act-on-target, --batch-size, --distance-bins, --terminal-goals and
+    --unclipped-r:
     beyond the paper, so the paper's
     setting is trained beside; only `planner`'s AgentConfig has them, the paper's and
     DQN's keep the paper's value."""
@@ -314,6 +316,7 @@ def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
     (["cartpole", "--unclipped-terminal-goals"], "--unclipped-terminal-goals needs --terminal-goals P > 0"),
     (["cartpole", "--reward-from-values"], "--reward-from-values needs --terminal-waypoints M > 0"),
     (["mountaincar", "--exact", "--terminal-waypoints", "5"], "with --terminal-waypoints W holds it already"),
+    (["Acrobot-v1", "--exact"], "--exact needs MountainCar or CartPole (their exact references)"),
     (["cartpole", "--terminal-waypoints", "-1"], "--terminal-waypoints and --jobs must not be negative"),
     (["cartpole", "--distance-bins", "40", "--clip-target"], "--clip-target clips a scalar y_Q"),
     (["cartpole", "--out", "/proc/not-here"], "is not writable"),
