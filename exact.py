@@ -1,4 +1,4 @@
-"""Exact references for MountainCar-v0: diagnostics of Sec. 4's MountainCar experiment.
+"""Exact references for MountainCar-v0 and CartPole-v1: diagnostics of Sec. 4's experiments.
 
 MountainCar is deterministic and 2-D with known dynamics, so the quantities the agent
 learns can be computed: the step distance d*(s, g) (the fewest steps T >= 1 after which
@@ -19,6 +19,11 @@ Exact on the grid MDP, d* is a discretisation of the true distance: its error ag
 the simulator (`discretisation_error`, `flag_error`) grows with d*, since the search
 picks the paths that gain most from the rounding to cell centres (optimistic on long
 pairs). The controller's realised return is a true one: a lower bound on the optimum.
+
+CartPole is deterministic too, with gymnasium's Euler step (`cartpole_step`): the best
+possible goal-conditioned return beside Fig. 1a by search (`best_gc_return`), and the
+planner's chosen segments run by pi_g itself (`cartpole_plan_check`), which says whether
+Sec. 4.3's planned V(s0) errs in V, in R or in the plan.
 """
 from dataclasses import replace
 from typing import NamedTuple
