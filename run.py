@@ -547,7 +547,7 @@ FIGURES = [  # file, title, y label, [(method, metric, label)]
          ("d_ball", "exact values ball to ball + flag, exact controller"),
          ("d_noflag", "exact, exact, no flag in W"))]
      + [("planner", "exact_optimal_return", "optimal (grid)")]),
-    ("plan_check.png", "CartPole: the planned V(s0) against its plan's exact value (--exact)",
+    ("plan_check.png", "Planned V(s0) and its plan's exact value (--exact)",
      "discounted external return",
      [("planner", "ext_value_est", "planned V(s0)"),
       ("planner", "exact_plan_value", "its plan, each segment run by pi_g on the exact dynamics"),
