@@ -583,7 +583,7 @@ def cartpole_plan_check(agent, plan, waypoints, reward_range, preplanned, env, s
     planner = Planner(agent, waypoints, reward_range, plan, preplanned=preplanned)
     W, gamma = planner.W, agent.cfg.gamma
     T, R = pi_g_segments(env, agent, W, W[planner.selection], delta, max_steps)
-    V = np.where(np.isfinite(T), gamma ** np.where(np.isfinite(T), T, 0.0), 0.0)
+    V = gamma ** T  # 0 where unreached (T = inf)
     n, rows = len(W), np.arange(len(W))
     true_W = {"R": np.zeros((n, n)), "V": np.zeros((n, n))}
     true_W["R"][rows, planner.selection], true_W["V"][rows, planner.selection] = R, V
@@ -597,7 +597,7 @@ def cartpole_plan_check(agent, plan, waypoints, reward_range, preplanned, env, s
                                max_steps)
         true_s = {"R": np.zeros((1, n)), "V": np.zeros((1, n))}
         true_s["R"][0, j0] = R0[0]
-        true_s["V"][0, j0] = gamma ** T0[0] if np.isfinite(T0[0]) else 0.0
+        true_s["V"][0, j0] = gamma ** T0[0]
         values.append(plan_value(planner, s, true_W, true_s))
     nan = float("nan")
     return {"exact_seg_reached": float(ok.mean()),
