@@ -21,7 +21,9 @@ picks the paths that gain most from the rounding to cell centres (optimistic on 
 pairs). The controller's realised return is a true one: a lower bound on the optimum.
 
 CartPole is deterministic too, with gymnasium's Euler step (`cartpole_step`): the best
-possible goal-conditioned return beside Fig. 1a by search (`best_gc_return`), and the
+possible goal-conditioned return beside Fig. 1a by search (`best_gc_return`), where greedy
+pi_g leaves the fastest way to a goal (`pi_g_choices`: each action's exact steps to g at
+every state of its run), and the
 planner's chosen segments run by pi_g itself (`cartpole_plan_check`), which says whether
 Sec. 4.3's planned V(s0) errs in V, in R or in the plan.
 """
@@ -542,6 +544,40 @@ def best_gc_return(env, delta, rng, goals=200, beam=4096, gamma=0.99, d_range=(1
         if complete < max_steps:
             upper += gamma ** (T if T is not None and T <= complete + 1 else complete + 1)
     return lower / goals, upper / goals
+
+
+def pi_g_choices(env, agent, state, g, delta, max_steps=150, beam=4096, horizon=150):
+    """Beside Fig. 1a: where greedy pi_g leaves the fastest way to g on CartPole. pi_g,
+    a_t = argmax_a Q(s_t, a, g), runs from the simulator state `state` (float64) on the
+    exact dynamics until s_t reaches g, the pole falls or max_steps pass; at every s_t
+    on the way each action's exact steps to g are
+
+        T*_a(s_t) = 1 if s'_a reaches g, inf if s'_a ends the episode, else 1 + T*(s'_a),
+
+    T*(s) the first step of `reach_search` (inf if none within `horizon`; beyond the steps
+    its beam checked exhaustively, an upper bound). pi_g's action is optimal where
+    T*_{a_t} = min_a T*_a; the choice matters (is decisive) where T*_0 != T*_1; and
+    V*_g(s_t) = gamma^(min_a T*_a), which Q(s_t, a_t, g) estimates.
+    Returns (T_star (n, 2), actions (n,), Q (n, 2)) for pi_g's n steps."""
+    x, T_star, actions, Q = np.array(state, np.float64), [], [], []
+    for _ in range(max_steps):
+        q = agent.q_values(x.astype(np.float32), g)[0]
+        a = int(np.argmax(q))
+        nxt, ended = cartpole_step(env, x[None], np.array([[0], [1]]))  # both actions
+        T = []
+        for s2, end in zip(nxt[:, 0], ended[:, 0]):
+            if reached(s2.astype(np.float32), g, delta):  # on the ending step too, as gc_evaluate
+                T.append(1.0)
+            elif end:
+                T.append(np.inf)
+            else:
+                t = reach_search(env, s2, g, delta, beam, horizon)[0]
+                T.append(np.inf if t is None else 1.0 + t)
+        T_star.append(T), actions.append(a), Q.append(q)
+        x = nxt[a, 0]
+        if T[a] == 1.0 or ended[a, 0]:
+            break
+    return np.array(T_star), np.array(actions), np.array(Q, np.float64)
 
 
 # ---- CartPole: the planner's segments against pi_g on the exact dynamics --------------

@@ -704,6 +704,10 @@ class BangBang:
         push = s[:, 2] + 0.5 * s[:, 3] + 0.05 * s[:, 1] - 0.02 * (g[:, 0] - s[:, 0])
         return (push > 0).astype(np.int64), np.zeros(len(x), np.float32)
 
+    def q_values(self, s, g):  # Q(s, ., g) whose argmax is policy_values' action
+        a = self.policy_values(self.inputs(np.atleast_2d(s), np.atleast_2d(g)))[0]
+        return np.eye(2)[a]
+
 
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), max_steps=st.integers(1, 60))
@@ -780,3 +784,67 @@ def test_the_plan_check_values_the_chosen_plan_by_its_segments_run_by_pi_g():
         T0, R0 = exact.pi_g_segments(env, agent, np.array(env.unwrapped.state)[None], W[[j0]], delta)
         values.append(R0[0] + (GAMMA ** T0[0] if np.isfinite(T0[0]) else 0.0) * u[j0])
     assert out["exact_plan_value"] == pytest.approx(np.mean(values), rel=1e-9)
+
+
+# ---- CartPole: pi_g's choices against the exact steps to g -----------------------------
+
+def choices_case(goal_seed, horizon=6, max_steps=8):
+    """A paper goal near a reset state (delta and d as in the reach_search test), and
+    pi_g_choices of BangBang on it with a beam that keeps every sequence of `horizon`."""
+    env, delta = gym.make("CartPole-v1"), np.array([0.01, 0.1, 0.01, 0.15], np.float32)
+    rng = np.random.default_rng(goal_seed)
+    seed = int(rng.integers(2**31))
+    s0, _ = env.reset(seed=seed)
+    g = gcplan.sample_goal(np.asarray(s0, np.float32), delta, rng, (0.5, 3.0))
+    start = env.unwrapped.state.copy()
+    result = exact.pi_g_choices(env, BangBang(), start, g, delta, max_steps, 2**horizon, horizon)
+    return env, delta, seed, start, g, result
+
+
+@settings(max_examples=10, deadline=None)
+@given(goal_seed=st.integers(0, 2**31 - 1))
+def test_pi_g_choices_are_pi_gs_run_and_each_actions_exact_steps_to_g(goal_seed):
+    """pi_g_choices against gymnasium: its actions are greedy pi_g's, played until g is
+    reached, the pole falls or max_steps pass; at every state on the way T*_a is 1 + the
+    first step at which any action sequence after a reaches g (a brute force over all
+    2^6 sequences), 1 if a itself reaches g and inf if a ends the episode first."""
+    horizon, max_steps = 6, 8
+    env, delta, seed, start, g, (T_star, actions, Q) = choices_case(goal_seed, horizon, max_steps)
+    agent, state = BangBang(), start.copy()
+    for t, (T, a) in enumerate(zip(T_star, actions)):
+        obs = state.astype(np.float32)
+        assert a == np.argmax(agent.q_values(obs, g)[0]) and np.array_equal(Q[t], agent.q_values(obs, g)[0])
+        for b in (0, 1):
+            first, end = _first_reach(env, seed, state, [b], g, delta, ends=True)
+            if first is not None:
+                assert T[b] == 1
+                continue
+            if end is not None:
+                assert T[b] == np.inf
+                continue
+            env.reset(seed=seed)
+            env.unwrapped.state = state.copy()
+            env.step(b)
+            after = env.unwrapped.state.copy()
+            firsts = [_first_reach(env, seed, after, seq, g, delta)
+                      for seq in itertools.product((0, 1), repeat=horizon)]
+            best = min((f for f in firsts if f is not None), default=None)
+            assert T[b] == (np.inf if best is None else 1 + best)
+        env.reset(seed=seed)
+        env.unwrapped.state = state.copy()
+        obs, _, terminated, _, _ = env.step(int(a))
+        state = env.unwrapped.state.copy()
+        ends = bool(gcplan.reached(obs, g, delta)) or terminated
+        assert ends == (t == len(actions) - 1) or (not ends and len(actions) == max_steps)
+
+
+def test_pi_g_choices_meet_decisive_and_tied_choices():
+    """The premise of the test above: over its first draws, some choices are decisive
+    (T*_0 != T*_1), right and wrong, some tied, and some goals are reached."""
+    cases = [choices_case(k)[-1] for k in range(12)]
+    T = np.concatenate([c[0] for c in cases])
+    a = np.concatenate([c[1] for c in cases])
+    decisive = T[:, 0] != T[:, 1]
+    right = T[np.arange(len(a)), a] == T.min(axis=1)
+    assert np.any(decisive & right) and np.any(decisive & ~right) and np.any(~decisive)
+    assert any(c[0][-1, c[1][-1]] == 1 for c in cases)
