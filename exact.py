@@ -557,7 +557,8 @@ def pi_g_choices(env, agent, state, g, delta, max_steps=150, beam=4096, horizon=
     T*(s) the first step of `reach_search` (inf if none within `horizon`; beyond the steps
     its beam checked exhaustively, an upper bound). pi_g's action is optimal where
     T*_{a_t} = min_a T*_a; the choice matters (is decisive) where T*_0 != T*_1; and
-    V*_g(s_t) = gamma^(min_a T*_a), which Q(s_t, a_t, g) estimates.
+    V*_g(s_t) = gamma^(min_a T*_a), the optimal V_g(s) = E[gamma^T] of Sec. 3.2, which
+    max_a Q(s_t, a, g) estimates; the reach test is Sec. 4.1's (`gcplan.reached`).
     Returns (T_star (n, 2), actions (n,), Q (n, 2)) for pi_g's n steps."""
     x, T_star, actions, Q = np.array(state, np.float64), [], [], []
     for _ in range(max_steps):

@@ -805,37 +805,29 @@ def choices_case(goal_seed, horizon=6, max_steps=8):
 @given(goal_seed=st.integers(0, 2**31 - 1))
 def test_pi_g_choices_are_pi_gs_run_and_each_actions_exact_steps_to_g(goal_seed):
     """pi_g_choices against gymnasium: its actions are greedy pi_g's, played until g is
-    reached, the pole falls or max_steps pass; at every state on the way T*_a is 1 + the
-    first step at which any action sequence after a reaches g (a brute force over all
-    2^6 sequences), 1 if a itself reaches g and inf if a ends the episode first."""
+    reached, the pole falls or max_steps pass; at every state on the way T*_a is the first
+    step at which an action sequence starting with a reaches g (a brute force over a and
+    all 2^6 sequences after it), inf if none does: 1 if a itself reaches g, inf if a ends
+    the episode first, else 1 + the first step after a."""
     horizon, max_steps = 6, 8
     env, delta, seed, start, g, (T_star, actions, Q) = choices_case(goal_seed, horizon, max_steps)
     agent, state = BangBang(), start.copy()
     for t, (T, a) in enumerate(zip(T_star, actions)):
-        obs = state.astype(np.float32)
-        assert a == np.argmax(agent.q_values(obs, g)[0]) and np.array_equal(Q[t], agent.q_values(obs, g)[0])
+        q = agent.q_values(state.astype(np.float32), g)[0]
+        assert a == np.argmax(q) and np.array_equal(Q[t], q)
         for b in (0, 1):
-            first, end = _first_reach(env, seed, state, [b], g, delta, ends=True)
-            if first is not None:
-                assert T[b] == 1
-                continue
-            if end is not None:
-                assert T[b] == np.inf
-                continue
-            env.reset(seed=seed)
-            env.unwrapped.state = state.copy()
-            env.step(b)
-            after = env.unwrapped.state.copy()
-            firsts = [_first_reach(env, seed, after, seq, g, delta)
-                      for seq in itertools.product((0, 1), repeat=horizon)]
-            best = min((f for f in firsts if f is not None), default=None)
-            assert T[b] == (np.inf if best is None else 1 + best)
+            firsts = [_first_reach(env, seed, state, (b, *after), g, delta)
+                      for after in itertools.product((0, 1), repeat=horizon)]
+            assert T[b] == min((f for f in firsts if f is not None), default=np.inf)
         env.reset(seed=seed)
         env.unwrapped.state = state.copy()
         obs, _, terminated, _, _ = env.step(int(a))
         state = env.unwrapped.state.copy()
         ends = bool(gcplan.reached(obs, g, delta)) or terminated
-        assert ends == (t == len(actions) - 1) or (not ends and len(actions) == max_steps)
+        if t < len(actions) - 1:
+            assert not ends  # the run goes on past no reached goal and no fall
+        else:
+            assert ends or len(actions) == max_steps
 
 
 def test_pi_g_choices_meet_decisive_and_tied_choices():
