@@ -160,6 +160,7 @@ class PlanConfig:
     solver: str = "iterate"        # "iterate" (Eq. 3/7 as in the paper) or "policy" (`solve`)
     bounds: bool = False           # project R onto the bounds from V and the reward range
     max_segment: int = None        # k_max: only the pairs with V >= gamma^k_max are usable
+    min_segment: int = None        # k_min: of those, only the pairs with V <= gamma^k_min
     pessimistic: bool = False      # select and evaluate by the lowest backup of Q/Q', R/R'
     k_nearest: int = None          # of each waypoint's usable pairs keep the k nearest (SGM)
     near_fallback: bool = False    # a row with no usable pair keeps those within k_max of its nearest
@@ -174,6 +175,11 @@ class PlanConfig:
         if self.max_segment is not None and not (isinstance(self.max_segment, int)
                                                  and self.max_segment >= 1):
             raise ValueError(f"max_segment must be None or an integer >= 1, got {self.max_segment}")
+        k_min = self.min_segment
+        if k_min is not None and not (isinstance(k_min, int) and self.max_segment is not None
+                                      and 2 <= k_min <= self.max_segment):
+            raise ValueError(f"min_segment must be None or an integer in [2, max_segment], with "
+                             f"max_segment set, got {k_min} (V <= gamma holds already for 1)")
         if self.k_nearest is not None and not (isinstance(self.k_nearest, int) and self.k_nearest >= 1
                                                and self.max_segment is not None):
             raise ValueError(f"k_nearest must be None or an integer >= 1, with max_segment set, "
@@ -194,6 +200,10 @@ class PlanConfig:
         """The cut-off gamma^k_max on V_{s'}(s) of a usable pair (None without k_max:
         every pair is usable, as in the paper)."""
         return None if self.max_segment is None else gamma ** self.max_segment
+
+    def floor(self, gamma):
+        """The floor gamma^k_min: a usable pair has V_{s'}(s) <= it (None without k_min)."""
+        return None if self.min_segment is None else gamma ** self.min_segment
 
 
 class Planner:
@@ -219,7 +229,8 @@ class Planner:
     The other variants of `plan` (a PlanConfig; default the paper's planner): an agent
     trained with Eq. 6's clipped target (`clipped`) plans by Eq. 7 unless `pessimistic`,
     one without by Eq. 3; solver="policy" solves step 4 by policy iteration;
-    without `bounds` no step 2, without `max_segment` every pair is usable, `k_nearest`
+    without `bounds` no step 2, without `max_segment` every pair is usable, `min_segment`
+    keeps of them only those k_min or more steps away, `k_nearest`
     keeps the k nearest of each row's usable pairs, `near_fallback` keeps a row without
     usable pairs only those within k_max of its nearest, `dead_ends` values the waypoints
     whose rows have no usable pair at the lowest return (`dead_ends`, after step 2; the
@@ -316,16 +327,22 @@ class Planner:
 
     def usable(self, pv):
         """Step 3: the usable pairs of the pair values pv (None: every pair), V >= gamma^k_max,
-        a row with none keeping all (`usable_pairs`); with `near_fallback` (beyond the paper)
+        a row with none keeping all (`usable_pairs`). Beyond the paper: with `near_fallback`
         such a row keeps only the pairs within k_max steps of its nearest prediction,
-        V >= gamma^k_max max_j V[i, j], not every far waypoint; with `k_nearest`, of those
-        only the k of largest V in each row, ties kept (SGM: the graph stays sparse where
-        states crowd)."""
+        V >= gamma^k_max max_j V[i, j], not every far waypoint; with `min_segment`, of the
+        usable pairs only those with V <= gamma^k_min, a row with none keeping them (the
+        reach test ends a segment within delta of its waypoint, the DP goes on from the
+        waypoint itself: a chain of one-step segments, or a waypoint its own next, valued
+        r / (1 - gamma), plans to balance on waypoints the states drift away from); with
+        `k_nearest`, of those only the k of largest V in each row, ties kept (SGM: the
+        graph stays sparse where states crowd)."""
         if self.cutoff is None:
             return None
         V = pv["V"]
         fallback = V >= self.cutoff * V.max(axis=1, keepdims=True) if self.plan.near_fallback else True
         usable = usable_pairs(V >= self.cutoff, fallback)
+        if self.plan.min_segment is not None:  # a row with none at least k_min away keeps these
+            usable = usable_pairs(usable & (V <= self.plan.floor(self.gamma)), usable)
         k = self.plan.k_nearest
         if k is None or k >= usable.shape[1]:
             return usable

@@ -156,6 +156,9 @@ PLANNERS = {  # the planner variants of --planner, --ablation and `replan`
                                        solver="policy"),   # + Eq. 7 by policy iteration
     "bounds+cutoff+pessimistic": PlanConfig(bounds=True, max_segment=20,
                                             pessimistic=True),  # + the min selects, too
+    "bounds+cutoff+pessimistic+min2": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
+                                                 min_segment=2),  # + no pair predicted
+    # within one step (V > gamma^2): no waypoint its own next, no chain of one-step hops
     "bounds+cutoff+pessimistic+near": PlanConfig(bounds=True, max_segment=20, pessimistic=True,
                                                  near_fallback=True),  # + a row without a pair within
     # k_max keeps those within k_max of its nearest, not every far waypoint

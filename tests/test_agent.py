@@ -922,7 +922,8 @@ def test_config_refuses_values_that_would_silently_mean_something_else(field, va
 
 @pytest.mark.parametrize("field, value", [("max_segment", 0), ("max_segment", 2.5),
                                           ("solver", "exact"), ("k_nearest", 5),
-                                          ("near_fallback", True), ("dead_ends", True)])
+                                          ("near_fallback", True), ("dead_ends", True),
+                                          ("min_segment", 3), ("min_segment", 1)])
 def test_plan_config_refuses_values_that_would_silently_mean_something_else(field, value):
     from planner import PlanConfig
     with pytest.raises(ValueError, match=field):

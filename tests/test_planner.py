@@ -1019,6 +1019,68 @@ def test_near_fallback_keeps_a_row_without_usable_pairs_within_k_max_of_its_near
     np.testing.assert_array_equal(near.v, v)
 
 
+@settings(max_examples=60, **SETTINGS)
+@given(seed=st.integers(0, 3), data=st.data())
+def test_min_segment_keeps_the_usable_pairs_at_least_k_min_steps_away(seed, data):
+    """min_segment keeps, of each row's usable pairs (V >= gamma^k_max, or all of a row with
+    none), exactly those predicted k_min or more steps away, V <= gamma^k_min; a row with
+    none of them keeps its usable pairs unchanged. So a waypoint is its own next (V_w(w)
+    clipped to gamma, one step) only where nothing else is usable, and the pre-plan solves
+    on those edges. On random V (steps 1-80, k_max 2-30, k_min 2-k_max; a diagonal of one
+    step) and on the pair values of a small agent whose rows spread across the cut-off."""
+    agent, W = spread_agent(seed)
+    gamma = agent.cfg.gamma
+    k_max = data.draw(st.integers(2, 30), label="k_max")
+    k_min = data.draw(st.integers(2, k_max), label="k_min")
+    base = planner.PlanConfig(bounds=True, max_segment=k_max, pessimistic=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        far = planner.Planner(agent, W, (1.0, 1.0), replace(base, min_segment=k_min))
+        plain_planner = planner.Planner(agent, W, (1.0, 1.0), base)
+    steps = data.draw(hnp.arrays(np.float64, (12, 12), elements=st.floats(1, 80)), label="steps")
+    np.fill_diagonal(steps, 1.0)
+    one_step_diagonal = gamma ** steps.astype(np.float32)
+    for V in (one_step_diagonal, planner.pair_values(agent, W, W)["V"]):
+        kept, plain = far.usable({"V": V}), plain_planner.usable({"V": V})
+        far_enough = plain & (V <= far.plan.floor(gamma))
+        has = far_enough.any(axis=1)
+        np.testing.assert_array_equal(kept[has], far_enough[has])
+        np.testing.assert_array_equal(kept[~has], plain[~has])
+        assert kept.any(axis=1).all() and np.all(kept <= plain)
+        if V is one_step_diagonal:  # no waypoint its own next where another is usable
+            assert not np.any(np.diag(kept) & has)
+    projected = far.pairs(W, True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        v = planner.solve(projected["R"], projected["V"], projected["R_target"],
+                          projected["V_target"], usable=far.usable(projected), pessimistic=True)
+    np.testing.assert_array_equal(far.v, v)
+
+
+def test_min_segment_values_a_self_loop_by_the_segments_that_leave():
+    """The case min_segment is for, by hand: a waypoint predicted to reach itself in one step
+    (V = gamma, R = 1, CartPole's reward) is valued 1 / (1 - gamma) by its own pair, the
+    most any plan can earn; with min_segment = 2 its value comes from the segments that
+    leave it, here one to a waypoint 5 steps away valued at a fall (V = 0 after it)."""
+    from gcplan import Agent, AgentConfig
+
+    gamma = 0.99
+    V = np.array([[gamma, gamma ** 5], [0.0, 0.0]], np.float32)
+    R = np.array([[1.0, (1 - gamma ** 5) / (1 - gamma)], [1.0, 1.0]], np.float32)
+    agent = Agent(1, 2, AgentConfig(gamma=gamma, hidden=(8,)), np.random.default_rng(0))
+    base = planner.PlanConfig(bounds=True, max_segment=20, pessimistic=True)
+    values = {}
+    for k_min in (None, 2):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            p = planner.Planner(agent, np.zeros((2, 1)), (1.0, 1.0), replace(base, min_segment=k_min))
+        values[k_min] = planner.solve(R, V, R, V, usable=p.usable({"V": V}), pessimistic=True,
+                                      tol=1e-10, max_iters=100_000)
+    np.testing.assert_allclose(values[None][0], 1 / (1 - gamma), rtol=1e-6)
+    np.testing.assert_allclose(values[2], [(1 - gamma ** 5) / (1 - gamma) + gamma ** 5, 1.0],
+                               rtol=1e-6)
+
+
 @settings(max_examples=30, **SETTINGS)
 @given(seed=st.integers(0, 3), k_max=st.integers(5, 40),
        reward_range=st.sampled_from([(1.0, 1.0), (-1.0, -1.0), (-1.0, 2.0)]),
