@@ -952,6 +952,17 @@ def test_pessimistic_policy_iteration_needs_few_backups():
     assert pi["iterations"] <= 30 < 300 <= it["iterations"]
 
 
+def assert_preplan_solved_on_its_usable_pairs(p, W):
+    """The pre-plan of the pessimistic planner p is the DP solved on its own usable pairs
+    of W x W, R projected onto its bounds."""
+    projected = p.pairs(W, True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        v = planner.solve(projected["R"], projected["V"], projected["R_target"],
+                          projected["V_target"], usable=p.usable(projected), pessimistic=True)
+    np.testing.assert_array_equal(p.v, v)
+
+
 @settings(max_examples=40, **SETTINGS)
 @given(seed=st.integers(0, 2**32 - 1), k=st.integers(1, 60))
 def test_k_nearest_keeps_the_k_closest_usable_pairs_of_each_row(seed, k):
@@ -978,12 +989,7 @@ def test_k_nearest_keeps_the_k_closest_usable_pairs_of_each_row(seed, k):
         np.testing.assert_array_equal(np.sort(V[row_kept])[::-1][:n], top)
         assert row_kept.sum() == (V[row_usable] >= top[-1]).sum()  # more only on ties
     np.testing.assert_array_equal(full.v, plain.v)
-    projected = p.pairs(W, True)  # the pre-plan's pair values, R projected onto its bounds
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        v = planner.solve(projected["R"], projected["V"], projected["R_target"],
-                          projected["V_target"], usable=kept, pessimistic=True)
-    np.testing.assert_array_equal(p.v, v)
+    assert_preplan_solved_on_its_usable_pairs(p, W)
 
 
 
@@ -1011,12 +1017,7 @@ def test_near_fallback_keeps_a_row_without_usable_pairs_within_k_max_of_its_near
         assert kept.any(axis=1).all() and np.all(kept <= plain)
         for row, k in zip(V[~has], kept[~has]):
             assert k[np.argmax(row)] and np.array_equal(k, row >= cutoff * row.max())
-    projected = near.pairs(W, True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        v = planner.solve(projected["R"], projected["V"], projected["R_target"],
-                          projected["V_target"], usable=near.usable(projected), pessimistic=True)
-    np.testing.assert_array_equal(near.v, v)
+    assert_preplan_solved_on_its_usable_pairs(near, W)
 
 
 @settings(max_examples=60, **SETTINGS)
@@ -1049,12 +1050,7 @@ def test_min_segment_keeps_the_usable_pairs_at_least_k_min_steps_away(seed, data
         assert kept.any(axis=1).all() and np.all(kept <= plain)
         if V is one_step_diagonal:  # no waypoint its own next where another is usable
             assert not np.any(np.diag(kept) & has)
-    projected = far.pairs(W, True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        v = planner.solve(projected["R"], projected["V"], projected["R_target"],
-                          projected["V_target"], usable=far.usable(projected), pessimistic=True)
-    np.testing.assert_array_equal(far.v, v)
+    assert_preplan_solved_on_its_usable_pairs(far, W)
 
 
 def test_min_segment_values_a_self_loop_by_the_segments_that_leave():
