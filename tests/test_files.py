@@ -288,6 +288,8 @@ def test_reward_range_with_a_non_finite_reward_is_an_error(bad):
 
 # ---- replan: the saved agents, damaged ones listed ---------------------------------------
 
+# The paper's iteration of Eq. 7 need not converge; replan reports that, the direct planner warns.
+@pytest.mark.filterwarnings("ignore:waypoint DP .* did not converge:RuntimeWarning")
 def test_replan_replans_the_saved_agents_with_the_numbers_of_a_direct_planner(run_copy):
     """Every variant on every seed's agent; the numbers are those of a Planner built
     directly on the saved agent, waypoints and reward range."""
