@@ -42,7 +42,7 @@ def paper_iteration(R, V, R_target=None, V_target=None, tol=1e-6, max_iters=3000
 
 
 def solve(R, V, R_target=None, V_target=None, usable=None, solver="iterate", pessimistic=False,
-          tol=1e-6, max_iters=3000, return_info=False):
+          tol=1e-6, max_iters=3000, return_info=False, warn=True):
     """v[i] = V(w_i), the value of the best plan from every waypoint, for R[i, j] = R_{w_j}(w_i),
     V[i, j] = V_{w_j}(w_i), and the targets R', V' if given (R~ = min(R, R'), V~ = min(V, V')):
 
@@ -58,7 +58,8 @@ def solve(R, V, R_target=None, V_target=None, usable=None, solver="iterate", pes
     `tol`. solver="policy": exact policy iteration, a few dozen linear solves where the
     iteration takes thousands of sweeps; with Eq. 7's targets, the selection that solves
     Eq. 3 on the online values, evaluated exactly with the min (it cannot cycle).
-    A RuntimeWarning if not converged, a ValueError on overflow; with `return_info` also
+    A RuntimeWarning if not converged (unless not `warn`, for callers that report
+    info["converged"] themselves), a ValueError on overflow; with `return_info` also
     {"iterations", "converged", "change"}."""
     R = np.asarray(R)
     if usable is not None:
@@ -93,7 +94,7 @@ def solve(R, V, R_target=None, V_target=None, usable=None, solver="iterate", pes
     if not np.all(np.isfinite(v)):
         raise ValueError(f"waypoint DP ({solver}) overflowed to non-finite values "
                          f"(max |R| = {np.max(np.abs(R if usable is None else R[usable])):.3g})")
-    if not info["converged"]:
+    if warn and not info["converged"]:
         warnings.warn(f"waypoint DP ({solver}) did not converge in {info['iterations']} "
                       f"iterations (last change {info['change']:.3g})", RuntimeWarning, stacklevel=2)
     return (v, info) if return_info else v
@@ -236,14 +237,17 @@ class Planner:
     whose rows have no usable pair at the lowest return (`dead_ends`, after step 2; the
     mask is `dead`). `preplanned`: step 1 done already
     (`pair_values(agent, W, W)` with targets, holding every pair this planner reads),
-    shared between variants; `all_pairs`: every network on every pair, as a reference.
+    shared between variants; `all_pairs`: every network on every pair, as a reference;
+    `warn`: whether step 4's solves warn when the DP does not converge (`solve`; off for
+    callers that report `info["converged"]`: a warnings filter is process-wide, not
+    per thread).
     `terminal` (beyond the paper): which waypoints are terminal states, e.g. MountainCar's
     flag from the buffer; their rows are `absorbing`, so step 4 values them at exactly 0.
     """
 
     def __init__(self, agent, waypoints, reward_range=None, plan=None, preplanned=None,
-                 chunk_pairs=4096, all_pairs=False, terminal=None):
-        self.agent, self.chunk_pairs, self.all_pairs = agent, chunk_pairs, all_pairs
+                 chunk_pairs=4096, all_pairs=False, terminal=None, warn=True):
+        self.agent, self.chunk_pairs, self.all_pairs, self.warn = agent, chunk_pairs, all_pairs, warn
         self.plan = plan = PlanConfig() if plan is None else plan
         self.gamma, self.targets = agent.cfg.gamma, agent.cfg.clipped
         if plan.bounds and reward_range is None:
@@ -360,7 +364,7 @@ class Planner:
         usable = self.usable(pv)
         self.v, self.info = solve(pv["R"], pv["V"], *targets, usable=usable,
                                   solver=self.plan.solver, pessimistic=self.plan.pessimistic,
-                                  return_info=True)
+                                  return_info=True, warn=self.warn)
         select, evaluate = backups(pv["R"], pv["V"], *targets, self.plan.pessimistic, usable)
         self.selection = plan_step(select, evaluate, self.v)[0]
         segment = _take(evaluate, (np.arange(len(self.v)), self.selection))

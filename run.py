@@ -319,13 +319,11 @@ def plan_episodes(agent, plan, waypoints, reward_range, env, seeds, delta, prepl
     marked `terminal` absorbing), then one episode per seed, re-planning at every step
     (`plan_episode`). Returns the planner, the episodes' (return, discounted return,
     V(s0)) and the seconds of the pre-plan."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # reported as plan_converged
-        t = time.perf_counter()
-        planner = make_planner(agent, waypoints, reward_range, plan, preplanned=preplanned,
-                               delta=delta, terminal=terminal)
-        preplan = time.perf_counter() - t
-        runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
+    t = time.perf_counter()
+    planner = make_planner(agent, waypoints, reward_range, plan, preplanned=preplanned,
+                           delta=delta, terminal=terminal, warn=False)  # reported as plan_converged
+    preplan = time.perf_counter() - t
+    runs = np.array([plan_episode(env, planner, seed) for seed in seeds])
     return planner, runs, preplan
 
 
@@ -1151,11 +1149,10 @@ def bench_planning(quick, agent_path):
     for dp_key, act_key, plan in (("dp", "act_ms_default", default),
                                  ("dp_policy", "act_ms_default_policy", replace(default, solver="policy")),
                                  ("dp_paper", "act_ms", PLANNERS["paper"])):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # reported as dp_converged
-            t = time.perf_counter()  # the DP, and R's projection onto its bounds if any
-            planner = planners[dp_key] = make_planner(agent, W, (1.0, 1.0), plan, preplanned=pv)
-            dp = time.perf_counter() - t
+        t = time.perf_counter()  # the DP, and R's projection onto its bounds if any
+        planner = planners[dp_key] = make_planner(agent, W, (1.0, 1.0), plan, preplanned=pv,
+                                                  warn=False)  # reported as dp_converged
+        dp = time.perf_counter() - t
         info = planner.info
         act = _timed(lambda: planner.act(states[-1]), 5 if quick else 50)
         out.update({f"{dp_key}_ms_per_iter_N{n}": 1e3 * dp / info["iterations"], f"{dp_key}_s_N{n}": dp,

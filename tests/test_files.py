@@ -288,8 +288,8 @@ def test_reward_range_with_a_non_finite_reward_is_an_error(bad):
 
 # ---- replan: the saved agents, damaged ones listed ---------------------------------------
 
-# The paper's iteration of Eq. 7 need not converge; replan reports that, the direct planner warns.
-@pytest.mark.filterwarnings("ignore:waypoint DP .* did not converge:RuntimeWarning")
+# The paper's iteration of Eq. 7 need not converge; replan reports that instead of warning.
+@pytest.mark.filterwarnings("error:waypoint DP .* did not converge:RuntimeWarning")
 def test_replan_replans_the_saved_agents_with_the_numbers_of_a_direct_planner(run_copy):
     """Every variant on every seed's agent; the numbers are those of a Planner built
     directly on the saved agent, waypoints and reward range."""
@@ -304,13 +304,14 @@ def test_replan_replans_the_saved_agents_with_the_numbers_of_a_direct_planner(ru
         for variant in ("paper", run.Experiment.planner, "bounds+cutoff+pessimistic+cleanup"):
             agent, arrays = Agent.load(path)
             planner = make_planner(agent, arrays["waypoints"], tuple(arrays["reward_range"]),
-                                   run.PLANNERS[variant], delta=arrays["delta"])
+                                   run.PLANNERS[variant], delta=arrays["delta"], warn=False)
             runs = np.array([plan_episode(env, planner, 10_000 + i) for i in range(2)])
             row = next(r for r in rows if r["path"] == path and r["variant"] == variant)
             assert float(row["return"]) == runs[:, 0].mean()
             assert float(row["true"]) == runs[:, 1].mean()
             assert float(row["estimate"]) == runs[:, 2].mean()
             assert int(row["cleanups"]) == getattr(planner, "cleanups", 0)
+            assert row["converged"] == str(bool(planner.info["converged"]))
     text = (run_copy / "replan.md").read_text()
     assert "(2 seeds, 2 episodes each" in text and "Not replanned" not in text
     for variant in run.PLANNERS:

@@ -369,10 +369,16 @@ def test_valid_edge_inputs_accepted(V):
 
 
 def test_non_convergence_warns():
-    """One sweep cannot converge here (v_1 = max_j R = (1, 2), v_2 != v_1): warn."""
+    """One sweep cannot converge here (v_1 = max_j R = (1, 2), v_2 != v_1): warn, unless
+    told not to."""
     with pytest.warns(RuntimeWarning):
         v = solve(_R, _V, tol=1e-12, max_iters=1)
     np.testing.assert_allclose(v, [1.0, 2.0])  # exactly one sweep from v = 0
+    with warnings.catch_warnings():  # warn=False: only info["converged"] says it
+        warnings.simplefilter("error", RuntimeWarning)
+        quiet, info = solve(_R, _V, tol=1e-12, max_iters=1, return_info=True, warn=False)
+    np.testing.assert_array_equal(quiet, v)
+    assert not info["converged"] and info["iterations"] == 1
 
 
 @solvers

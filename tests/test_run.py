@@ -589,9 +589,9 @@ def test_a_failed_job_fails_alone_with_its_traceback_logged(tmp_path, monkeypatc
     assert f"run.py: error: {line} (traceback in " in capsys.readouterr().err
 
 
-# The paper's DP need not converge; plan_episodes silences that with warnings.catch_warnings,
-# which is process-wide and so does not hold in every thread of an in-process worker.
-@pytest.mark.filterwarnings("ignore:waypoint DP .* did not converge:RuntimeWarning")
+# The paper's DP need not converge; plan_episodes reports it as plan_converged and builds its
+# planners with warn=False. A warning from a worker thread would fail its job, and this test.
+@pytest.mark.filterwarnings("error:waypoint DP .* did not converge:RuntimeWarning")
 def test_a_run_on_a_dask_cluster_measures_what_a_local_run_does(quick_run):
     distributed = pytest.importorskip("distributed")
     local, _ = quick_run
