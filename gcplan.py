@@ -60,6 +60,8 @@ class AgentConfig:
                                         # (SoRB's distributional critic); 0: the paper's scalar
     n_step: int = 1                     # targets over up to n stored steps (`replay.n_step`);
                                         # 1: the paper's one-step TD (Eq. 4-6)
+    next_state_model: bool = False      # pi_g reads V_g one step ahead through a linear model of
+                                        # the next state fit on the buffer (`Agent.model_actions`)
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else."""
@@ -288,6 +290,7 @@ class Agent:
         self.target_params, _ = mlp.join([net.target for net in nets])
         self.grad = grad  # the gradients of Q and R, written by their backward passes
         self.opt = Adam([self.params], lr=cfg.lr)
+        self.model = self.delta = None  # cfg.next_state_model's f_a and reach scale (`fit_model`)
 
     def acting(self):
         """The Q networks that pi_g and V_g read: the online ones, or with cfg.act_on_target
@@ -314,16 +317,54 @@ class Agent:
 
     def policy_values(self, x):
         """For rows x = inputs(s, g): pi_g(s) = argmax_a Q(s, a, g) (the members' mean) and
-        V_g(s) = Q(s, pi_g(s), g), with an ensemble the members' lowest."""
+        V_g(s) = Q(s, pi_g(s), g), with an ensemble the members' lowest; with
+        cfg.next_state_model, pi_g(s) from `model_actions` once a model is fit."""
         qs = [self.values(q(x)) for q in self.acting()]
-        a = np.argmax(ensemble_mean(qs), axis=1)
+        if self.cfg.next_state_model and self.model is not None:
+            a = self.model_actions(x)
+        else:
+            a = np.argmax(ensemble_mean(qs), axis=1)
         return a, lowest(at(q, a) for q in qs)
 
     def act(self, s, g, rng=None, epsilon=0.0):
-        """pi_g(s) = argmax_a Q(s, a, g); with probability epsilon a uniform action."""
+        """pi_g(s) = argmax_a Q(s, a, g) (`policy_values`); with probability epsilon a
+        uniform action."""
         if epsilon > 0 and rng.random() < epsilon:
             return int(rng.integers(self.n_actions))
+        if self.cfg.next_state_model and self.model is not None:
+            return int(self.model_actions(self.inputs(*np.atleast_2d(s, g)))[0])
         return int(np.argmax(self.q_values(s, g)[0]))
+
+    # Beyond the paper: Q(s, a, g) ranks the actions at s by the few transitions that took
+    # each, while V_g is read at every state; on CartPole's kept agents V_g one step ahead
+    # reaches about twice the goals that argmax_a Q does (RESULTS.md).
+    def fit_model(self, buffer, delta):
+        """f_a(s) = [s, 1] M_a, the next state after action a, by least squares on the
+        replay buffer's transitions (s, a, s'); delta, the reach test's scale, is kept for
+        `model_actions`. An action with too few transitions keeps f_a(s) = s."""
+        n, d = len(buffer), self.state_dim
+        S = np.concatenate([buffer.s[:n], np.ones((n, 1), buffer.s.dtype)], 1).astype(np.float64)
+        M = np.tile(np.eye(d + 1, d), (self.n_actions, 1, 1))
+        for a in range(self.n_actions):  # one solve per action, not per transition
+            rows = buffer.a[:n] == a
+            if rows.sum() > d:
+                M[a] = np.linalg.lstsq(S[rows], buffer.s2[:n][rows].astype(np.float64), rcond=None)[0]
+        self.model, self.delta = M.astype(np.float32), np.asarray(delta, np.float32)
+
+    def model_actions(self, x):
+        """pi_g(s) read one step ahead, for rows x = inputs(s, g): Q(s, a, g) = gamma r_g +
+        gamma V_g(s') (Sec. 3.2, Eq. 4) with the model's s' = f_a(s) (`fit_model`),
+
+            pi_g(s) = argmax_a  1 if f_a(s) reaches g, else V_g(f_a(s)),
+
+        V_g(s') = max_b Q(s', b, g) (the members' mean)."""
+        d = self.state_dim
+        s, g = x[:, :d], x[:, d:]
+        g = g + s if self.cfg.relative_goals else g
+        S2 = np.concatenate([s, np.ones((len(s), 1), s.dtype)], 1) @ self.model  # (A, n, d)
+        ahead = np.stack([self.q_values(S2[a], g).max(axis=1) for a in range(self.n_actions)], 1)
+        ahead[reached(np.moveaxis(S2, 0, 1), g[:, None], self.delta)] = 1.0
+        return np.argmax(ahead, axis=1)
 
     def update(self, batch):
         """The update step of Algorithm 1 on one minibatch; returns the losses.
@@ -421,7 +462,8 @@ class Agent:
     def save(self, path, **arrays):
         """Save Q, Q', R, R' (of every member), the AgentConfig and any arrays (waypoints,
         delta) to one `.npz`."""
-        mlp.save(path, **self._networks(), **arrays, config=json.dumps(asdict(self.cfg)))
+        model = {} if self.model is None else {"model": self.model, "model_delta": self.delta}
+        mlp.save(path, **self._networks(), **model, **arrays, config=json.dumps(asdict(self.cfg)))
 
     def _networks(self):
         """The networks by the names that `save` gives them: Q, Q_target, R, R_target for
@@ -471,6 +513,8 @@ class Agent:
                 raise ValueError(f"{path}: network {name} has sizes {items[name].sizes}, but Q's "
                                  f"input and output and AgentConfig.hidden {cfg.hidden} need {net.sizes}")
             net.flat[...] = items.pop(name).flat
+        if "model" in items:
+            agent.model, agent.delta = items.pop("model"), items.pop("model_delta")
         return agent, items
 
 
@@ -490,6 +534,8 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, sta
     else:
         s = start
     g = choose_goal(s, buffer, delta, rng, cfg)
+    if cfg.next_state_model and len(buffer):
+        agent.fit_model(buffer, delta)
     reach = lambda s_, g_: reached(s_, g_, delta)
     states, actions, rewards, terminals = [s], [], [], []
     while True:

@@ -89,6 +89,7 @@ class Experiment:
     clip_target: bool = False    # `planner`'s y_Q clipped to [0, gamma] (AgentConfig.clip_target)
     act_on_target: bool = False  # `planner`'s pi_g and V_g read from Q' (AgentConfig.act_on_target)
     n_step: int = 1              # `planner`'s targets over up to n stored steps (AgentConfig.n_step)
+    next_state_model: bool = False  # `planner`'s pi_g one step ahead (AgentConfig.next_state_model)
     relative_goals: bool = False  # every UVFA reads (s, g - s): input handling, so both settings
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
     exact: bool = False          # the planner against exact values: MountainCar's decomposition,
@@ -137,7 +138,7 @@ PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, termin
              unclipped_terminal_goals=False, unclipped_r=False, terminal_waypoints=0, reward_from_values=False,
              spread=0, critics=1,
              batch_size=32, distance_bins=0, clip_target=False, act_on_target=False, n_step=1,
-             planner="paper")
+             next_state_model=False, planner="paper")
 
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
@@ -359,7 +360,8 @@ def make_config(exp, method):
                        unclipped_r=exp.unclipped_r and method != "planner_noclip",
                        critics=exp.critics, batch_size=exp.batch_size,
                        distance_bins=exp.distance_bins, clip_target=exp.clip_target,
-                       act_on_target=exp.act_on_target, n_step=exp.n_step)
+                       act_on_target=exp.act_on_target, n_step=exp.n_step,
+                       next_state_model=exp.next_state_model)
 
 
 def plan_config(exp, method):
@@ -807,6 +809,9 @@ def parse_settings(argv):
                    help="`planner`'s y_Q clipped to V_g's range [0, gamma] (beyond the paper)")
     p.add_argument("--act-on-target", action="store_true", default=None,
                    help="`planner`'s pi_g and V_g read from the target networks Q' (beyond the paper)")
+    p.add_argument("--next-state-model", action="store_true", default=None,
+                   help="`planner`'s pi_g(s) = argmax_a V_g(f_a(s)), f_a a linear model of the "
+                   "next state fit on the buffer (beyond the paper)")
     p.add_argument("--n-step", type=int, help="`planner`'s targets over up to n stored steps "
                    "(beyond the paper; 1: the paper's one-step TD)")
     p.add_argument("--relative-goals", action="store_true", default=None,

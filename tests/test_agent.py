@@ -1094,3 +1094,81 @@ def test_distance_bins_refuse_the_baseline_bad_counts_and_a_clipped_target():
             AgentConfig(distance_bins=bad)
     with pytest.raises(ValueError, match="clip_target clips a scalar y_Q"):
         AgentConfig(distance_bins=4, clip_target=True)
+
+
+# ---- beyond the paper: pi_g read one step ahead through a linear next-state model ------
+
+@settings(deadline=None, max_examples=25)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_fit_model_recovers_a_linear_system_from_the_buffer(seed):
+    """Transitions s' = [s, 1] M_a of a linear system: fit_model's least squares finds M_a
+    for each action, to float32 rounding; an action never taken keeps f_a(s) = s."""
+    rng = np.random.default_rng(seed)
+    agent = make_agent(True, 0, next_state_model=True)
+    M = rng.normal(0, 1, size=(N_ACTIONS, STATE_DIM + 1, STATE_DIM))
+    buf = ReplayBuffer(200, STATE_DIM)
+    S = rng.normal(size=(200, STATE_DIM)).astype(np.float32)
+    A = np.where(rng.random(200) < 0.5, 0, 1) if N_ACTIONS > 1 else np.zeros(200, int)
+    S2 = (np.c_[S, np.ones(200)] @ M)[A, np.arange(200)].astype(np.float32)
+    buf.add(S, A, np.zeros(200), np.zeros(200), S2, S2, np.zeros(200, bool))
+    agent.fit_model(buf, np.ones(STATE_DIM))
+    for a in range(N_ACTIONS):
+        if np.sum(A == a) > STATE_DIM:
+            np.testing.assert_allclose(agent.model[a], M[a], rtol=1e-4, atol=1e-4)
+    unused = ReplayBuffer(10, STATE_DIM)
+    unused.add(S[:10], np.zeros(10, int), np.zeros(10), np.zeros(10), S2[:10], S2[:10], np.zeros(10, bool))
+    agent.fit_model(unused, np.ones(STATE_DIM))
+    np.testing.assert_array_equal(agent.model[1], np.eye(STATE_DIM + 1, STATE_DIM))
+
+
+class _Values:
+    """A stand-in Q network for the tests of model_actions: every action's value is
+    sign * ||s - g||^2 for rows x = (s, g), so V_g(s') is known in closed form."""
+    def __init__(self, sign):
+        self.sign = sign
+
+    def __call__(self, x):
+        v = self.sign * np.sum((x[:, :STATE_DIM] - x[:, STATE_DIM:]) ** 2, axis=1, keepdims=True)
+        return np.repeat(v, N_ACTIONS, axis=1).astype(np.float32)
+
+
+@settings(deadline=None, max_examples=25)
+@given(seed=st.integers(0, 2**31 - 1), sign=st.sampled_from([-1.0, 1.0]))
+def test_model_actions_choose_the_best_value_one_step_ahead(seed, sign):
+    """pi_g(s) = argmax_a (1 if f_a(s) reaches g else V_g(f_a(s))), in model_actions, act
+    and policy_values, whose V_g(s) stays Q(s, pi_g(s), g); without a model, argmax_a Q."""
+    rng = np.random.default_rng(seed)
+    agent = make_agent(True, 1, next_state_model=True)
+    x = rng.normal(size=(64, 2 * STATE_DIM)).astype(np.float32)
+    s, g = x[:, :STATE_DIM], x[:, STATE_DIM:]
+    Q = agent.Q.online(x)
+    assert [agent.act(*row) for row in zip(s, g)] == list(np.argmax(Q, axis=1))  # no model yet
+    agent.model = rng.normal(0, 1, size=(N_ACTIONS, STATE_DIM + 1, STATE_DIM)).astype(np.float32)
+    agent.delta = np.full(STATE_DIM, 0.5, np.float32)
+    agent.model[1, :STATE_DIM] *= 0  # f_1(s) = the model's bias row: put g there for some rows
+    g[:16] = agent.model[1, STATE_DIM]
+    agent.acting = lambda: [_Values(sign)]
+    S2 = np.stack([np.c_[s, np.ones(len(s))] @ agent.model[a] for a in range(N_ACTIONS)], 1)
+    ahead = sign * np.sum((S2 - g[:, None]) ** 2, axis=2)
+    hit = np.sum(((S2 - g[:, None]) / 0.5) ** 2, axis=2) <= 1.0
+    expected = np.argmax(np.where(hit, 1.0, ahead), axis=1)
+    assert hit[:16, 1].all()
+    x = np.concatenate([s, g], axis=1)
+    np.testing.assert_array_equal(agent.model_actions(x), expected)
+    a, V = agent.policy_values(x)
+    np.testing.assert_array_equal(a, expected)
+    np.testing.assert_array_equal(V, _Values(sign)(x)[np.arange(len(x)), a])
+    assert [agent.act(*row) for row in zip(s, g)] == list(expected)
+
+
+def test_the_next_state_model_is_saved_and_loaded_with_the_agent(tmp_path):
+    agent = make_agent(True, 2, next_state_model=True)
+    agent.model = np.random.default_rng(0).normal(size=(N_ACTIONS, STATE_DIM + 1, STATE_DIM)).astype(np.float32)
+    agent.delta = np.full(STATE_DIM, 0.3, np.float32)
+    agent.save(tmp_path / "a.npz", waypoints=np.zeros((2, STATE_DIM)))
+    loaded, arrays = Agent.load(tmp_path / "a.npz")
+    np.testing.assert_array_equal(loaded.model, agent.model)
+    np.testing.assert_array_equal(loaded.delta, agent.delta)
+    assert sorted(arrays) == ["waypoints"]
+    x = np.random.default_rng(1).normal(size=(32, 2 * STATE_DIM)).astype(np.float32)
+    np.testing.assert_array_equal(loaded.model_actions(x), agent.model_actions(x))

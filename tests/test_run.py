@@ -271,10 +271,11 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
     (["--terminal-goals", "0.25"], "terminal_goals", 0.25, 0.0),
     (["--terminal-goals", "0.25", "--unclipped-terminal-goals"], "unclipped_terminal_goals", True,
      False),
-    (["--unclipped-r"], "unclipped_r", True, False)])
+    (["--unclipped-r"], "unclipped_r", True, False),
+    (["--next-state-model"], "next_state_model", True, False)])
 def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, paper):
-    """--clip-target, --act-on-target, --batch-size, --distance-bins, --terminal-goals and
-    --unclipped-r:
+    """--clip-target, --act-on-target, --batch-size, --distance-bins, --terminal-goals,
+    --unclipped-r and --next-state-model:
     beyond the paper, so the paper's
     setting is trained beside; only `planner`'s AgentConfig has them, the paper's and
     DQN's keep the paper's value."""
