@@ -327,8 +327,8 @@ class Agent:
         return a, lowest(at(q, a) for q in qs)
 
     def act(self, s, g, rng=None, epsilon=0.0):
-        """pi_g(s) = argmax_a Q(s, a, g) (`policy_values`); with probability epsilon a
-        uniform action."""
+        """pi_g(s) as `policy_values` chooses it (argmax_a Q(s, a, g), or `model_actions`);
+        with probability epsilon a uniform action."""
         if epsilon > 0 and rng.random() < epsilon:
             return int(rng.integers(self.n_actions))
         if self.cfg.next_state_model and self.model is not None:
@@ -337,7 +337,7 @@ class Agent:
 
     # Beyond the paper: Q(s, a, g) ranks the actions at s by the few transitions that took
     # each, while V_g is read at every state; on CartPole's kept agents V_g one step ahead
-    # reaches about twice the goals that argmax_a Q does (RESULTS.md).
+    # reaches half as much again as argmax_a Q does (RESULTS.md).
     def fit_model(self, buffer, delta):
         """f_a(s) = [s, 1] M_a, the next state after action a, by least squares on the
         replay buffer's transitions (s, a, s'); delta, the reach test's scale, is kept for
@@ -352,8 +352,9 @@ class Agent:
         self.model, self.delta = M.astype(np.float32), np.asarray(delta, np.float32)
 
     def model_actions(self, x):
-        """pi_g(s) read one step ahead, for rows x = inputs(s, g): Q(s, a, g) = gamma r_g +
-        gamma V_g(s') (Sec. 3.2, Eq. 4) with the model's s' = f_a(s) (`fit_model`),
+        """pi_g(s) read one step ahead, for rows x = inputs(s, g): Q(s, a, g) = gamma if s'
+        reaches g, else gamma V_g(s') (Sec. 3.2's E[gamma^T]), with the model's s' = f_a(s)
+        (`fit_model`),
 
             pi_g(s) = argmax_a  1 if f_a(s) reaches g, else V_g(f_a(s)),
 
