@@ -316,24 +316,27 @@ class Agent:
         return ensemble_mean([self.values(q(self.inputs(s, g))) for q in self.acting()])
 
     def policy_values(self, x):
-        """For rows x = inputs(s, g): pi_g(s) = argmax_a Q(s, a, g) (the members' mean) and
-        V_g(s) = Q(s, pi_g(s), g), with an ensemble the members' lowest; with
-        cfg.next_state_model, pi_g(s) from `model_actions` once a model is fit."""
+        """For rows x = inputs(s, g): pi_g(s) (`greedy_actions`) and V_g(s) = Q(s, pi_g(s), g),
+        with an ensemble the members' lowest."""
         qs = [self.values(q(x)) for q in self.acting()]
-        if self.cfg.next_state_model and self.model is not None:
-            a = self.model_actions(x)
-        else:
-            a = np.argmax(ensemble_mean(qs), axis=1)
+        a = self.greedy_actions(x, qs)
         return a, lowest(at(q, a) for q in qs)
 
+    def greedy_actions(self, x, qs=None):
+        """pi_g(s) = argmax_a Q(s, a, g) (the members' mean) for rows x = inputs(s, g), from
+        their Q values `qs` if given; with cfg.next_state_model, once a model is fit, pi_g
+        read one step ahead (`model_actions`)."""
+        if self.cfg.next_state_model and self.model is not None:
+            return self.model_actions(x)
+        qs = [self.values(q(x)) for q in self.acting()] if qs is None else qs
+        return np.argmax(ensemble_mean(qs), axis=1)
+
     def act(self, s, g, rng=None, epsilon=0.0):
-        """pi_g(s) as `policy_values` chooses it (argmax_a Q(s, a, g), or `model_actions`);
-        with probability epsilon a uniform action."""
+        """pi_g(s) (`greedy_actions`) for one state and goal; with probability epsilon a
+        uniform action."""
         if epsilon > 0 and rng.random() < epsilon:
             return int(rng.integers(self.n_actions))
-        if self.cfg.next_state_model and self.model is not None:
-            return int(self.model_actions(self.inputs(*np.atleast_2d(s, g)))[0])
-        return int(np.argmax(self.q_values(s, g)[0]))
+        return int(self.greedy_actions(self.inputs(*np.atleast_2d(s, g)))[0])
 
     # Beyond the paper: Q(s, a, g) ranks the actions at s by the few transitions that took
     # each, while V_g is read at every state; on CartPole's kept agents V_g one step ahead

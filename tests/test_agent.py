@@ -1102,23 +1102,19 @@ def test_distance_bins_refuse_the_baseline_bad_counts_and_a_clipped_target():
 @given(seed=st.integers(0, 2**31 - 1))
 def test_fit_model_recovers_a_linear_system_from_the_buffer(seed):
     """Transitions s' = [s, 1] M_a of a linear system: fit_model's least squares finds M_a
-    for each action, to float32 rounding; an action never taken keeps f_a(s) = s."""
+    for each action taken, to float32 rounding; the action never taken keeps f_a(s) = s."""
     rng = np.random.default_rng(seed)
     agent = make_agent(True, 0, next_state_model=True)
     M = rng.normal(0, 1, size=(N_ACTIONS, STATE_DIM + 1, STATE_DIM))
     buf = ReplayBuffer(200, STATE_DIM)
     S = rng.normal(size=(200, STATE_DIM)).astype(np.float32)
-    A = np.where(rng.random(200) < 0.5, 0, 1) if N_ACTIONS > 1 else np.zeros(200, int)
+    A = np.arange(200) % (N_ACTIONS - 1)  # the last action never taken
     S2 = (np.c_[S, np.ones(200)] @ M)[A, np.arange(200)].astype(np.float32)
     buf.add(S, A, np.zeros(200), np.zeros(200), S2, S2, np.zeros(200, bool))
     agent.fit_model(buf, np.ones(STATE_DIM))
-    for a in range(N_ACTIONS):
-        if np.sum(A == a) > STATE_DIM:
-            np.testing.assert_allclose(agent.model[a], M[a], rtol=1e-4, atol=1e-4)
-    unused = ReplayBuffer(10, STATE_DIM)
-    unused.add(S[:10], np.zeros(10, int), np.zeros(10), np.zeros(10), S2[:10], S2[:10], np.zeros(10, bool))
-    agent.fit_model(unused, np.ones(STATE_DIM))
-    np.testing.assert_array_equal(agent.model[1], np.eye(STATE_DIM + 1, STATE_DIM))
+    for a in range(N_ACTIONS - 1):
+        np.testing.assert_allclose(agent.model[a], M[a], rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(agent.model[-1], np.eye(STATE_DIM + 1, STATE_DIM))
 
 
 class _Values:
