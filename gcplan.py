@@ -373,7 +373,7 @@ class Agent:
     def update(self, batch):
         """The update step of Algorithm 1 on one minibatch; returns the losses.
 
-        a'  = argmax_b Q(s', b, g)                                  (Eq. 5: argmax_b Q'(s', b, g))
+        a'  = pi_g(s') = argmax_b Q(s', b, g)                       (Eq. 5: argmax_b Q'(s', b, g))
         y_Q = gamma r_g + gamma (1 - d) min(Q(s', a', g), Q'(s', a', g))  (Eq. 6; Eq. 5: Q'(s', a', g))
         y_R = r         + gamma (1 - d) min(R(s', a', g), R'(s', a', g))  (Eq. 4, with Eq. 6 or 5)
         L_Q = mean (y_Q - Q(s, a, g))^2,   L_R = mean 1[a = pi_g(s)] (y_R - R(s, a, g))^2
@@ -383,6 +383,8 @@ class Agent:
         gamma Q' (1 - d), would learn E[gamma^(T-1)], 1/gamma more per segment.
         The DQN baseline: g = 0, r in place of gamma r_g, d = terminated, no R.
         An ensemble: a' and pi_g(s) from the members' mean Q, each member's y its own.
+        cfg.next_state_model (beyond the paper): a' and pi_g(s) by its rule
+        (`greedy_actions`), the actions the agent takes, once a model is fit.
         cfg.clip_target (beyond the paper): y_Q clipped to [0, gamma], where V_g lies.
         cfg.n_step > 1 (beyond the paper): a row carried m steps by `replay.n_step` has its
         gamma^m in place of each gamma above, r its m steps' discounted return, s' the
@@ -414,7 +416,9 @@ class Agent:
 
         Q = Outputs(self.Qs, x)
         online, target_s2 = self.values(Q.online), self.values(Q.target_s2)
-        pi = np.argmax(ensemble_mean(online), axis=-1)  # pi_g(s) and pi_g(s'), 2B rows
+        # pi_g(s) and pi_g(s'), 2B rows: the pi_g the agent acts and plans with, so Q and R
+        # learn the values of the policy that reads them (with cfg.next_state_model its rule)
+        pi = self.greedy_actions(x, online)
         a2 = pi[B:] if cfg.clipped else np.argmax(ensemble_mean(target_s2), axis=-1)  # a'
         if cfg.clipped and cfg.unclipped_terminal_goals and "terminal_goal" in batch:
             eq5 = batch["terminal_goal"]

@@ -146,12 +146,13 @@ def make_batch(agent, seed):
 
 
 def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_on_policy=True,
-                 reward_scale=None, clipped_r=None):
+                 reward_scale=None, clipped_r=None, pi=None):
     """The TD targets and losses of Algorithm 1 / Eq. 4-6, computed from the networks'
     outputs before the update; the goal reward r_g counts gamma r_g (Sec. 3.2's V_g =
     E[gamma^T]) unless reward_scale says otherwise. Rows of an n-step batch (its "steps"
     m, `replay.n_step`) have gamma^m for gamma. clipped_r=False: y_R from R' alone at
-    Eq. 6's a' (AgentConfig.unclipped_r); default: as `clipped`."""
+    Eq. 6's a' (AgentConfig.unclipped_r); default: as `clipped`. pi = (pi_g(s), pi_g(s')):
+    the actions of R's mask and Eq. 6's a'; default: argmax_a Q."""
     gamma = agent.cfg.gamma
     if "steps" in batch:
         gamma = gamma ** batch["steps"].astype(np.float64)
@@ -164,7 +165,7 @@ def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_o
     cont = gamma * (1.0 - done.astype(np.float64))
     Qs, Qn, Qt = q64(agent.Q.online, x), q64(agent.Q.online, x2), q64(agent.Q.target, x2)
     if clipped:
-        a1 = np.argmax(Qn, axis=1)
+        a1 = np.argmax(Qn, axis=1) if pi is None else pi[1]
         boot_q = np.minimum(Qn[rows, a1], Qt[rows, a1])
     else:
         a1 = np.argmax(Qt, axis=1)
@@ -179,7 +180,7 @@ def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_o
         clipped_r = clipped if clipped_r is None else clipped_r
         boot_r = np.minimum(Rn[rows, a1], Rt[rows, a1]) if clipped_r else Rt[rows, a1]
         y_r = batch["r"].astype(np.float64) + cont * boot_r
-        mask = (a == np.argmax(Qs, axis=1)).astype(np.float64)
+        mask = (a == (np.argmax(Qs, axis=1) if pi is None else pi[0])).astype(np.float64)
         if not mask_on_policy:
             mask = np.ones(B)
         out.update(y_r=y_r, mask=mask, loss_r=np.mean(mask * (Rs[rows, a] - y_r) ** 2))
@@ -1155,6 +1156,29 @@ def test_model_actions_choose_the_best_value_one_step_ahead(seed, sign):
     np.testing.assert_array_equal(a, expected)
     np.testing.assert_array_equal(V, _Values(sign)(x)[np.arange(len(x)), a])
     assert [agent.act(*row) for row in zip(s, g)] == list(expected)
+
+
+@settings(deadline=None, max_examples=25)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_the_update_learns_the_values_of_the_rule_it_acts_by(seed):
+    """With a model fit, Eq. 6's a' = pi_g(s') and R's mask 1[a = pi_g(s)] come from the
+    rule the agent acts and plans by (`model_actions`), so Q and R learn that policy's
+    values; before the first fit, from argmax_a Q as in the paper."""
+    rng = np.random.default_rng(seed)
+    agent = make_agent(True, seed % 1000, next_state_model=True)
+    batch = make_batch(agent, seed)
+    before = hand_targets(agent, batch, True)
+    np.testing.assert_allclose(make_agent(True, seed % 1000, next_state_model=True).update(batch)["loss_q"],
+                               before["loss_q"], rtol=1e-5, atol=1e-8)
+    agent.model = rng.normal(0, 1, size=(N_ACTIONS, STATE_DIM + 1, STATE_DIM)).astype(np.float32)
+    agent.delta = np.full(STATE_DIM, 0.5, np.float32)
+    x = np.concatenate([batch["s"], batch["g"]], 1)
+    x2 = np.concatenate([batch["s2"], batch["g"]], 1)
+    pi = agent.model_actions(x), agent.model_actions(x2)
+    exp = hand_targets(agent, batch, True, pi=pi)
+    losses = agent.update(batch)
+    np.testing.assert_allclose(losses["loss_q"], exp["loss_q"], rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5, atol=1e-8)
 
 
 def test_the_next_state_model_is_saved_and_loaded_with_the_agent(tmp_path):
