@@ -60,8 +60,9 @@ class AgentConfig:
                                         # (SoRB's distributional critic); 0: the paper's scalar
     n_step: int = 1                     # targets over up to n stored steps (`replay.n_step`);
                                         # 1: the paper's one-step TD (Eq. 4-6)
-    next_state_model: bool = False      # pi_g reads V_g one step ahead through a linear model of
-                                        # the next state fit on the buffer (`Agent.model_actions`)
+    next_state_model: bool = False      # pi_g (acting, planning and the update's) reads V_g one step
+                                        # ahead through a linear model of the next state fit on
+                                        # the buffer (`Agent.model_actions`)
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else."""
