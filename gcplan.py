@@ -16,6 +16,7 @@ chaining, a new goal episode going on from a reached goal (`goal_episode(start=.
 """
 import json
 import math
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -63,6 +64,9 @@ class AgentConfig:
     next_state_model: bool = False      # pi_g (acting, planning and the update's) reads V_g one step
                                         # ahead through a linear model of the next state fit on
                                         # the buffer (`Agent.model_actions`)
+    average_rate: float = 0.0           # > 0: the agent evaluates, plans and is saved with a Polyak
+                                        # average of its weights at this rate (`Agent.averaged`);
+                                        # 0: the online weights, as the paper
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else."""
@@ -79,6 +83,7 @@ class AgentConfig:
             (self.batch_size >= 1 and self.buffer_size >= 1 and self.delta_steps >= 1,
              "batch_size, buffer_size and delta_steps must be positive"),
             (self.lr > 0 and 0 <= self.tau <= 1, f"need lr > 0 and tau in [0, 1], got {self.lr}, {self.tau}"),
+            (0 <= self.average_rate <= 1, f"average_rate must lie in [0, 1], got {self.average_rate}"),
             (isinstance(self.critics, int) and not isinstance(self.critics, bool) and self.critics >= 1,
              f"critics must be an integer >= 1, got {self.critics!r}"),
             (isinstance(self.distance_bins, int) and not isinstance(self.distance_bins, bool)
@@ -291,6 +296,8 @@ class Agent:
         self.target_params, _ = mlp.join([net.target for net in nets])
         self.grad = grad  # the gradients of Q and R, written by their backward passes
         self.opt = Adam([self.params], lr=cfg.lr)
+        # cfg.average_rate: the Polyak averages of the online and of the target weights
+        self.average = (self.params.copy(), self.target_params.copy()) if cfg.average_rate else None
         self.model = self.delta = None  # cfg.next_state_model's f_a and reach scale (`fit_model`)
 
     def acting(self):
@@ -445,7 +452,30 @@ class Agent:
             raise FloatingPointError(f"the TD loss diverged ({values})")
         self.opt.step([self.grad])  # Q and R, every member: one flat array
         polyak(self.target_params, self.params, cfg.tau)
+        if self.average is not None:
+            polyak(self.average[0], self.params, cfg.average_rate)
+            polyak(self.average[1], self.target_params, cfg.average_rate)
         return losses
+
+    # Beyond the paper: one snapshot of the online networks carries the noise of its last
+    # few hundred updates, and the planner reads a million pairs from it (RESULTS.md).
+    @contextmanager
+    def averaged(self):
+        """Inside the block Q, R (and Q', R') hold their Polyak averages (cfg.average_rate),
+
+            theta_avg <- (1 - rate) theta_avg + rate theta   after every update,
+
+        the weights the agent is evaluated, planned and saved with; outside it, and without
+        cfg.average_rate, the weights it trains."""
+        if self.average is None:
+            yield self
+            return
+        trained = self.params.copy(), self.target_params.copy()
+        self.params[...], self.target_params[...] = self.average
+        try:
+            yield self
+        finally:
+            self.params[...], self.target_params[...] = trained
 
     def distance_target(self, Q, value_s2, value_target_s2, a2, reached, terminated):
         """The distribution y_Q of T (cfg.distance_bins = H; Eq. 6 in distributions): T = 1
@@ -524,6 +554,8 @@ class Agent:
             net.flat[...] = items.pop(name).flat
         if "model" in items:
             agent.model, agent.delta = items.pop("model"), items.pop("model_delta")
+        if agent.average is not None:  # saved inside `averaged`: the weights are the averages
+            agent.average = (agent.params.copy(), agent.target_params.copy())
         return agent, items
 
 

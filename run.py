@@ -90,6 +90,7 @@ class Experiment:
     act_on_target: bool = False  # `planner`'s pi_g and V_g read from Q' (AgentConfig.act_on_target)
     n_step: int = 1              # `planner`'s targets over up to n stored steps (AgentConfig.n_step)
     next_state_model: bool = False  # `planner`'s pi_g one step ahead (AgentConfig.next_state_model)
+    average_rate: float = 0.0    # `planner` evaluated with its weights' Polyak average (AgentConfig.average_rate)
     relative_goals: bool = False  # every UVFA reads (s, g - s): input handling, so both settings
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
     exact: bool = False          # the planner against exact values: MountainCar's decomposition,
@@ -106,6 +107,8 @@ class Experiment:
                 or not 0 <= self.random_goals <= 1 or not 0 <= self.terminal_goals <= 1):
             raise ValueError("--her-window, --spread, --terminal-waypoints and --jobs must not be "
                              "negative, --random-goals and --terminal-goals must lie in [0, 1]")
+        if not 0 <= self.average_rate <= 1:
+            raise ValueError(f"--average-rate must lie in [0, 1], got {self.average_rate}")
         if self.distance_bins == 1 or self.distance_bins < 0:
             raise ValueError(f"--distance-bins must be 0 or at least 2, got {self.distance_bins}")
         if self.reward_from_values and not self.terminal_waypoints:
@@ -138,7 +141,7 @@ PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, termin
              unclipped_terminal_goals=False, unclipped_r=False, terminal_waypoints=0, reward_from_values=False,
              spread=0, critics=1,
              batch_size=32, distance_bins=0, clip_target=False, act_on_target=False, n_step=1,
-             next_state_model=False, planner="paper")
+             next_state_model=False, average_rate=0.0, planner="paper")
 
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
@@ -202,15 +205,16 @@ def train_method(method, exp, seed, delta, out):
         if step >= next_eval or step == exp.steps:
             # Common random numbers: planner and planner_noclip see the same goals,
             # waypoints are drawn alike, and plan episodes start from the same states.
-            results, plan = evaluate(method, agent, buffer, eval_env, delta, exp,
-                                     np.random.default_rng([seed, 3, step]))
-            results[method].update(best)
-            rows += record(results, out, seed, method, step)
-            if plan is not None:  # the agent, to plan again (`python run.py replan`)
-                arrays = dict(**plan, delta=delta, reward_range=buffer.reward_range())
-                agent.save(os.path.join(out, f"seed{seed}_{method}.npz"), **arrays)
-                if exp.keep_agents:  # and this evaluation's, kept (`replan --step`)
-                    agent.save(os.path.join(out, f"seed{seed}_{method}_step{step}.npz"), **arrays)
+            with agent.averaged():  # the weights it is evaluated with (--average-rate)
+                results, plan = evaluate(method, agent, buffer, eval_env, delta, exp,
+                                         np.random.default_rng([seed, 3, step]))
+                results[method].update(best)
+                rows += record(results, out, seed, method, step)
+                if plan is not None:  # the agent, to plan again (`python run.py replan`)
+                    arrays = dict(**plan, delta=delta, reward_range=buffer.reward_range())
+                    agent.save(os.path.join(out, f"seed{seed}_{method}.npz"), **arrays)
+                    if exp.keep_agents:  # and this evaluation's, kept (`replan --step`)
+                        agent.save(os.path.join(out, f"seed{seed}_{method}_step{step}.npz"), **arrays)
             next_eval += exp.eval_every
     return rows
 
@@ -361,7 +365,7 @@ def make_config(exp, method):
                        critics=exp.critics, batch_size=exp.batch_size,
                        distance_bins=exp.distance_bins, clip_target=exp.clip_target,
                        act_on_target=exp.act_on_target, n_step=exp.n_step,
-                       next_state_model=exp.next_state_model)
+                       next_state_model=exp.next_state_model, average_rate=exp.average_rate)
 
 
 def plan_config(exp, method):
@@ -812,6 +816,8 @@ def parse_settings(argv):
     p.add_argument("--next-state-model", action="store_true", default=None,
                    help="`planner`'s pi_g(s) = argmax_a V_g(f_a(s)), f_a a linear model of the "
                    "next state fit on the buffer (beyond the paper)")
+    p.add_argument("--average-rate", type=float, help="`planner` evaluated, planned and saved "
+                   "with a Polyak average of its weights at this rate (beyond the paper; 0: off)")
     p.add_argument("--n-step", type=int, help="`planner`'s targets over up to n stored steps "
                    "(beyond the paper; 1: the paper's one-step TD)")
     p.add_argument("--relative-goals", action="store_true", default=None,

@@ -1192,3 +1192,68 @@ def test_the_next_state_model_is_saved_and_loaded_with_the_agent(tmp_path):
     assert sorted(arrays) == ["waypoints"]
     x = np.random.default_rng(1).normal(size=(32, 2 * STATE_DIM)).astype(np.float32)
     np.testing.assert_array_equal(loaded.model_actions(x), agent.model_actions(x))
+
+
+# ---- the weights' average (AgentConfig.average_rate, beyond the paper) -----------------------
+
+@settings(deadline=None, max_examples=20)
+@given(seed=st.integers(0, 2**31 - 1), rate=st.floats(1e-4, 1.0), updates=st.integers(1, 6))
+def test_the_average_is_the_polyak_average_of_the_trained_weights(seed, rate, updates):
+    """theta_avg <- (1 - rate) theta_avg + rate theta after every update, from the initial
+    weights, for Q, R and for Q', R' alike; training itself is the same as without it."""
+    fresh = Agent(STATE_DIM, N_ACTIONS, AgentConfig(hidden=(5,), average_rate=rate),
+                  np.random.default_rng(seed))
+    np.testing.assert_array_equal(fresh.average[0], fresh.params)  # from the initial weights
+    np.testing.assert_array_equal(fresh.average[1], fresh.target_params)
+    agent = make_agent(True, seed % 1000, average_rate=rate)  # its targets moved after that
+    plain = make_agent(True, seed % 1000)
+    avg = tuple(a.astype(np.float64) for a in agent.average)
+    for k in range(updates):
+        batch = make_batch(agent, seed + k)
+        agent.update(batch)
+        plain.update(batch)
+        avg = tuple((1 - rate) * a + rate * p for a, p in zip(avg, (agent.params, agent.target_params)))
+    np.testing.assert_array_equal(agent.params, plain.params)
+    np.testing.assert_array_equal(agent.target_params, plain.target_params)
+    for mine, hand in zip(agent.average, avg):
+        np.testing.assert_allclose(mine, hand, rtol=1e-5, atol=1e-6)
+
+
+def test_inside_averaged_the_networks_read_the_average_and_get_the_trained_weights_back():
+    agent = make_agent(True, 3, average_rate=0.3)
+    for k in range(3):
+        agent.update(make_batch(agent, k))
+    trained = agent.params.copy(), agent.target_params.copy()
+    assert not np.array_equal(agent.average[0], trained[0])
+    x = np.random.default_rng(0).normal(size=(16, 2 * STATE_DIM)).astype(np.float32)
+    averaged_q = agent.Q.online.copy()
+    averaged_q.flat[...] = agent.average[0][:averaged_q.flat.size]  # Q comes first in `params`
+    with pytest.raises(KeyError):
+        with agent.averaged():
+            np.testing.assert_array_equal(agent.Q.online(x), averaged_q(x))
+            np.testing.assert_array_equal(agent.target_params, agent.average[1])
+            raise KeyError("an evaluation that fails")
+    np.testing.assert_array_equal(agent.params, trained[0])
+    np.testing.assert_array_equal(agent.target_params, trained[1])
+    plain = make_agent(True, 3)
+    assert plain.average is None
+    with plain.averaged():  # off: the trained weights
+        np.testing.assert_array_equal(plain.params, make_agent(True, 3).params)
+
+
+def test_an_agent_saved_inside_averaged_loads_with_the_average(tmp_path):
+    agent = make_agent(True, 4, average_rate=0.5)
+    agent.update(make_batch(agent, 0))
+    with agent.averaged():
+        agent.save(tmp_path / "a.npz")
+    loaded, _ = Agent.load(tmp_path / "a.npz")
+    np.testing.assert_array_equal(loaded.params, agent.average[0])
+    np.testing.assert_array_equal(loaded.target_params, agent.average[1])
+    with loaded.averaged():  # what was evaluated is what plans again
+        np.testing.assert_array_equal(loaded.params, agent.average[0])
+
+
+def test_an_average_rate_outside_zero_to_one_is_refused():
+    for rate in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="average_rate"):
+            AgentConfig(average_rate=rate)

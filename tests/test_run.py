@@ -128,6 +128,31 @@ def test_run_seed_is_deterministic(tmp_path):
     assert first == second and len(first) > 0
 
 
+def test_with_average_rate_planner_is_evaluated_and_saved_with_its_average(tmp_path, monkeypatch):
+    """--average-rate: every evaluation of `planner` reads the Polyak averages of its
+    weights, and the agent saved for `replan` holds them; DQN has none."""
+    s = replace(run.Experiment(), **{**quick_settings(), "steps": 200, "eval_every": 100,
+                                    "average_rate": 0.5})
+    seen, evaluate = [], run.evaluate
+
+    def spy(method, agent, *args):
+        average = None if agent.average is None else agent.average[0].copy()
+        seen.append((method, agent.params.copy(), average))
+        return evaluate(method, agent, *args)
+
+    monkeypatch.setattr(run, "evaluate", spy)
+    for method in ("planner", "dqn"):
+        run.run_method({"settings": asdict(s), "seed": 0, "method": method, "out": str(tmp_path)})
+    assert [m for m, _, _ in seen] == ["planner", "planner", "dqn", "dqn"]
+    for method, params, average in seen:
+        if method == "dqn":
+            assert average is None
+        else:
+            np.testing.assert_array_equal(params, average)
+    saved, _ = Agent.load(tmp_path / "seed0_planner.npz")
+    np.testing.assert_array_equal(saved.params, seen[1][1])
+
+
 def test_the_shared_preplan_skips_the_pairs_no_variant_can_select(monkeypatch):
     """The evaluation's one pre-plan runs R, Q', R' only on the pairs that can be selected
     when every variant evaluated has the same cut-off (this project's default: only the
@@ -272,10 +297,11 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
     (["--terminal-goals", "0.25", "--unclipped-terminal-goals"], "unclipped_terminal_goals", True,
      False),
     (["--unclipped-r"], "unclipped_r", True, False),
-    (["--next-state-model"], "next_state_model", True, False)])
+    (["--next-state-model"], "next_state_model", True, False),
+    (["--average-rate", "0.001"], "average_rate", 0.001, 0.0)])
 def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, paper):
     """--clip-target, --act-on-target, --batch-size, --distance-bins, --terminal-goals,
-    --unclipped-r and --next-state-model:
+    --unclipped-r, --next-state-model and --average-rate:
     beyond the paper, so the paper's
     setting is trained beside; only `planner`'s AgentConfig has them, the paper's and
     DQN's keep the paper's value."""
@@ -308,6 +334,7 @@ def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
     (["cartpole", "--seeds", "3,3"], "got '3,3'"),
     (["cartpole", "--out", ""], "--out must name a folder"),
     (["cartpole", "--waypoints", "0"], "--waypoints must be positive"),
+    (["cartpole", "--average-rate", "1.5"], "--average-rate must lie in [0, 1], got 1.5"),
     (["cartpole", "--steps", "100", "--eval-every", "200"], "--eval-every (200) is larger than --steps (100)"),
     (["cartpole", "--steps", "ten"], "invalid int value"),
     (["cartpole", "--critics", "0"], "--critics must be positive, got 0"),
