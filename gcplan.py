@@ -517,6 +517,7 @@ class Agent:
     def load(cls, path, **overrides):
         """The agent saved by `save`, with its saved AgentConfig (fields in `overrides`
         replaced, e.g. clipped=False), and the other saved arrays. The optimizer state
+        (and cfg.average_rate's average)
         is not kept: enough to plan, not to resume training. A file that holds no such
         agent raises one ValueError naming the file and the fault."""
         items = mlp.load(path)
@@ -554,8 +555,7 @@ class Agent:
             net.flat[...] = items.pop(name).flat
         if "model" in items:
             agent.model, agent.delta = items.pop("model"), items.pop("model_delta")
-        if agent.average is not None:  # saved inside `averaged`: the weights are the averages
-            agent.average = (agent.params.copy(), agent.target_params.copy())
+        agent.average = None  # saved inside `averaged`: its weights are the averages already
         return agent, items
 
 
