@@ -517,9 +517,9 @@ class Agent:
     def load(cls, path, **overrides):
         """The agent saved by `save`, with its saved AgentConfig (fields in `overrides`
         replaced, e.g. clipped=False), and the other saved arrays. The optimizer state
-        (and cfg.average_rate's average)
-        is not kept: enough to plan, not to resume training. A file that holds no such
-        agent raises one ValueError naming the file and the fault."""
+        and cfg.average_rate's average are not kept: enough to plan, not to resume
+        training. A file that holds no such agent raises one ValueError naming the file
+        and the fault."""
         items = mlp.load(path)
         path = mlp._npz(path)
         try:
