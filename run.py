@@ -90,7 +90,8 @@ class Experiment:
     act_on_target: bool = False  # `planner`'s pi_g and V_g read from Q' (AgentConfig.act_on_target)
     n_step: int = 1              # `planner`'s targets over up to n stored steps (AgentConfig.n_step)
     next_state_model: bool = False  # `planner`'s pi_g one step ahead (AgentConfig.next_state_model)
-    average_rate: float = 0.0    # `planner` evaluated with its weights' Polyak average (AgentConfig.average_rate)
+    average_rate: float = 0.0    # `planner` evaluated with its weights' Polyak average
+                                 # (AgentConfig.average_rate; CartPole's preset: 0.001)
     relative_goals: bool = False  # every UVFA reads (s, g - s): input handling, so both settings
     oracle_goals: int = 100      # CartPole: goals of the best-possible gc return (0: not measured)
     exact: bool = False          # the planner against exact values: MountainCar's decomposition,
@@ -133,7 +134,9 @@ class Experiment:
 
 # `planner` beyond the paper, measured best on CartPole (RESULTS.md): half of the goals
 # frontier goals, goal chaining, a quarter of the minibatch goals drawn from the buffer.
-BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25)
+# `planner`'s training beyond the paper on CartPole, and its evaluation on a Polyak average of
+# its weights (chosen on fresh seeds 130-139 under two kernels, RESULTS.md)
+BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25, average_rate=0.001)
 
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper);
 # --relative-goals is input handling and holds for both settings, so it is not among them.
@@ -817,7 +820,8 @@ def parse_settings(argv):
                    help="`planner`'s pi_g(s) = argmax_a V_g(f_a(s)), f_a a linear model of the "
                    "next state fit on the buffer (beyond the paper)")
     p.add_argument("--average-rate", type=float, help="`planner` evaluated, planned and saved "
-                   "with a Polyak average of its weights at this rate (beyond the paper; 0: off)")
+                   "with a Polyak average of its weights at this rate (beyond the paper; CartPole's "
+                   "default 0.001; 0: off)")
     p.add_argument("--n-step", type=int, help="`planner`'s targets over up to n stored steps "
                    "(beyond the paper; 1: the paper's one-step TD)")
     p.add_argument("--relative-goals", action="store_true", default=None,

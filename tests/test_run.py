@@ -298,7 +298,7 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
      False),
     (["--unclipped-r"], "unclipped_r", True, False),
     (["--next-state-model"], "next_state_model", True, False),
-    (["--average-rate", "0.001"], "average_rate", 0.001, 0.0)])
+    (["--average-rate", "0.01"], "average_rate", 0.01, 0.0)])
 def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, paper):
     """--clip-target, --act-on-target, --batch-size, --distance-bins, --terminal-goals,
     --unclipped-r, --next-state-model and --average-rate:
@@ -309,6 +309,18 @@ def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, pape
     assert getattr(s, field) == value and run.beyond_paper(s) and "planner_paper" in run.methods_of(s)
     assert [getattr(run.make_config(s, m), field) for m in ("planner", "planner_paper", "dqn")] \
         == [value, paper, paper]
+
+
+@pytest.mark.parametrize("args, planner_rate", [
+    (["cartpole"], 0.001), (["cartpole", "--average-rate", "0"], 0.0),
+    (["cartpole", "--paper"], 0.0), (["mountaincar"], 0.0)])
+def test_cartpole_evaluates_planner_on_its_weights_average_by_default(tmp_path, args, planner_rate):
+    """CartPole's default `planner` is evaluated on the Polyak average of its weights at
+    rate 0.001 (RESULTS.md); `--average-rate 0`, the paper's setting and MountainCar's
+    preset evaluate the trained weights, and the paper's agent and DQN never average."""
+    s, _, _ = run.parse_settings([*args, "--out", str(tmp_path / "run")])
+    rates = [run.make_config(s, m).average_rate for m in ("planner", "planner_paper", "dqn")]
+    assert rates == [planner_rate, 0.0, 0.0]
 
 
 def test_relative_goals_hold_for_both_goal_conditioned_settings(tmp_path):
