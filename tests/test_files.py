@@ -288,9 +288,20 @@ def test_reward_range_with_a_non_finite_reward_is_an_error(bad):
 
 # ---- replan: the saved agents, damaged ones listed ---------------------------------------
 
+@pytest.fixture
+def one_blas_thread():
+    """This process on one BLAS thread, as replan's jobs are (with another number of
+    threads a product is summed differently), and on its own number again afterwards."""
+    get = run._openblas("get_num_threads")
+    before = get() if get is not None else 1
+    run.set_blas_threads(1)
+    yield
+    run.set_blas_threads(before)
+
+
 # The paper's iteration of Eq. 7 need not converge; replan reports that instead of warning.
 @pytest.mark.filterwarnings("error:waypoint DP .* did not converge:RuntimeWarning")
-def test_replan_replans_the_saved_agents_with_the_numbers_of_a_direct_planner(run_copy):
+def test_replan_replans_the_saved_agents_with_the_numbers_of_a_direct_planner(run_copy, one_blas_thread):
     """Every variant on every seed's agent; the numbers are those of a Planner built
     directly on the saved agent, waypoints and reward range."""
     assert run.replan(str(run_copy), episodes=2, jobs=1) == 0
