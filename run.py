@@ -133,9 +133,8 @@ class Experiment:
                              f"not {ENVS[self.env]}")
 
 # `planner` beyond the paper, measured best on CartPole (RESULTS.md): half of the goals
-# frontier goals, goal chaining, a quarter of the minibatch goals drawn from the buffer.
-# `planner`'s training beyond the paper on CartPole, and its evaluation on a Polyak average of
-# its weights (chosen on fresh seeds 130-139 under two kernels, RESULTS.md)
+# frontier goals, goal chaining, a quarter of the minibatch goals drawn from the buffer, and
+# evaluation on a Polyak average of its weights (chosen on fresh seeds 130-139, two kernels).
 BEYOND = dict(goals="mixed", chain=True, her_window=10, random_goals=0.25, average_rate=0.001)
 
 # The paper's setting (Sec. 4): its goals, HER window, waypoints and planner (--paper);
@@ -1471,11 +1470,15 @@ def blas_kernel():
 
 
 def set_blas_threads(n):
-    """The BLAS threads of this process from now on (OpenBLAS; others keep theirs). A job
-    sets its own: a product is summed differently with another number of threads."""
-    set_threads = _openblas("set_num_threads")
-    if set_threads is not None:
-        set_threads(int(n))
+    """The BLAS threads of this process from now on (OpenBLAS; others keep theirs), and
+    the number it had (None for another BLAS). A job sets its own: a product is summed
+    differently with another number of threads."""
+    get_threads, set_threads = _openblas("get_num_threads"), _openblas("set_num_threads")
+    if set_threads is None:
+        return None
+    before = get_threads() if get_threads is not None else None
+    set_threads(int(n))
+    return before
 
 
 def _openblas(function):

@@ -292,11 +292,10 @@ def test_reward_range_with_a_non_finite_reward_is_an_error(bad):
 def one_blas_thread():
     """This process on one BLAS thread, as replan's jobs are (with another number of
     threads a product is summed differently), and on its own number again afterwards."""
-    get = run._openblas("get_num_threads")
-    before = get() if get is not None else 1
-    run.set_blas_threads(1)
+    before = run.set_blas_threads(1)
     yield
-    run.set_blas_threads(before)
+    if before is not None:
+        run.set_blas_threads(before)
 
 
 # The paper's iteration of Eq. 7 need not converge; replan reports that instead of warning.

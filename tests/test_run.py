@@ -178,7 +178,7 @@ def test_the_shared_preplan_skips_the_pairs_no_variant_can_select(monkeypatch):
                 for name, metrics in results.items()}
 
     default = replace(run.Experiment(), **quick_settings())
-    paper_training = replace(default, goals="local", chain=False, random_goals=0.0, average_rate=0.0)
+    paper_training = replace(default, **{k: v for k, v in run.PAPER.items() if k != "planner"})
     for s, cutoff in ((default, 0.99 ** run.PLANNERS[default.planner].max_segment),
                      (paper_training, None)):
         env, rng = gym.make("CartPole-v1"), np.random.default_rng(0)
