@@ -23,7 +23,7 @@ import numpy as np
 
 import mlp
 from mlp import MLP, Adam, polyak
-from replay import n_step, random_goals, store_episode, terminal_goals, trajectory_pairs
+from replay import n_step, random_goals, reached_rows, store_episode, terminal_goals, trajectory_pairs
 
 
 @dataclass
@@ -70,6 +70,11 @@ class AgentConfig:
     average_rate: float = 0.0           # > 0: the agent evaluates, plans and is saved with a Polyak
                                         # average of its weights at this rate (`Agent.averaged`);
                                         # 0: the online weights, as the paper
+    policy_head: int = 0                # K > 0: pi_g(s) = argmax_a pi(a | s, g), a classifier beside Q
+                                        # learnt by hindsight imitation of the stored actions that
+                                        # reached g within K steps (`Agent.update_policy`, GCSL);
+                                        # Q and R then evaluate it; 0: the paper's argmax_a Q
+    policy_batch: int = 256             # buffer rows drawn per imitation step (those within K kept)
 
     def __post_init__(self):
         """Refuse settings that would silently mean something else."""
@@ -103,6 +108,15 @@ class AgentConfig:
              "distance_bins is shifted by one"),
             (not (self.distance_bins and self.hindsight_bound),
              "hindsight_bound raises a scalar y_Q; with distance_bins y_Q is a distribution"),
+            (isinstance(self.policy_head, int) and not isinstance(self.policy_head, bool)
+             and self.policy_head >= 0 and self.policy_batch >= 1,
+             f"policy_head must be an integer >= 0 and policy_batch >= 1, got "
+             f"{self.policy_head!r}, {self.policy_batch!r}"),
+            (not (self.policy_head and self.next_state_model),
+             "policy_head and next_state_model are two rules for pi_g: choose one"),
+            (not (self.policy_head and self.distance_bins),
+             "policy_head evaluates its policy without Eq. 6's min, which distance_bins' "
+             "target takes by distributions"),
             (not (self.distance_bins and self.clip_target),
              "clip_target clips a scalar y_Q; with distance_bins y_Q is a distribution, whose "
              "value lies in [0, gamma] already"),
@@ -200,13 +214,17 @@ def at(values, actions):
     return values[..., np.arange(len(actions)), actions]
 
 
+def log_softmax(z):
+    """log softmax over the last axis, log p_k = z_k - log sum_j exp z_j (shifted by max z)."""
+    z = z - z.max(-1, keepdims=True)
+    return z - np.log(np.exp(z).sum(-1, keepdims=True))
+
+
 def step_log_distribution(logits, bins):
     """Distributional Q (AgentConfig.distance_bins = H): log p_k(s, a, g) for T = k steps
     to g, k = 1..H, the last bin holding "H or more, or never"; each action's log-softmax
     over its H outputs: (..., n_actions * H) -> (..., n_actions, H)."""
-    z = logits.reshape(*logits.shape[:-1], -1, bins)
-    z = z - z.max(-1, keepdims=True)
-    return z - np.log(np.exp(z).sum(-1, keepdims=True))
+    return log_softmax(logits.reshape(*logits.shape[:-1], -1, bins))
 
 
 def step_distribution(logits, bins):
@@ -282,11 +300,14 @@ class Agent:
     pairs (Q_k, R_k), each with its own target (SoRB): pi_g is greedy on the members'
     mean Q, every member learns the value of that one policy, and V_g(s), R_g(s) are
     the members' lowest (`policy_values`, planner.pair_values). `Q` and `R` are member 0.
+    Beyond the paper, cfg.policy_head adds `pi`, a classifier pi(a | s, g) on the same
+    inputs that pi_g follows (`greedy_actions`, `update_policy`).
     """
 
     def __init__(self, state_dim, n_actions, cfg, rng, goal_conditioned=True):
-        if cfg.distance_bins and not goal_conditioned:
-            raise ValueError("distance_bins is for goal reaching: the baseline's Q is a return")
+        if (cfg.distance_bins or cfg.policy_head) and not goal_conditioned:
+            raise ValueError("distance_bins and policy_head are for goal reaching: the baseline "
+                             "has no goals")
         self.cfg, self.state_dim, self.n_actions = cfg, state_dim, n_actions
         self.goal_conditioned = goal_conditioned
         sizes = (2 * state_dim, *cfg.hidden, n_actions)
@@ -294,6 +315,9 @@ class Agent:
         self.Qs = [TDNet(q_sizes, rng) for _ in range(cfg.critics)]
         self.Rs = [TDNet(sizes, rng) for _ in range(cfg.critics)] if goal_conditioned else []
         self.Q, self.R = self.Qs[0], (self.Rs[0] if goal_conditioned else None)
+        # cfg.policy_head: the classifier, with its own Adam (no target, not averaged)
+        self.pi = MLP(sizes, rng) if cfg.policy_head else None
+        self.pi_opt = Adam([self.pi.flat], lr=cfg.lr) if cfg.policy_head else None
         nets = self.Qs + self.Rs
         # One flat array for all of Q and R (and one for Q' and R'): one Adam step and one
         # Polyak update per TD update serve every network; Adam is elementwise, so this is exact.
@@ -338,7 +362,9 @@ class Agent:
     def greedy_actions(self, x, qs=None):
         """pi_g(s) = argmax_a Q(s, a, g) (the members' mean) for rows x = inputs(s, g), from
         their Q values `qs` if given; with cfg.next_state_model, once a model is fit, pi_g
-        read one step ahead (`model_actions`)."""
+        read one step ahead (`model_actions`); with cfg.policy_head argmax_a pi(a | s, g)."""
+        if self.pi is not None:
+            return np.argmax(self.pi(x), axis=1)
         if self.cfg.next_state_model and self.model is not None:
             return self.model_actions(x)
         qs = [self.values(q(x)) for q in self.acting()] if qs is None else qs
@@ -398,6 +424,10 @@ class Agent:
         An ensemble: a' and pi_g(s) from the members' mean Q, each member's y its own.
         cfg.next_state_model (beyond the paper): a' and pi_g(s) by its rule
         (`greedy_actions`), the actions the agent takes, once a model is fit.
+        cfg.policy_head (beyond the paper): a' and pi_g(s) from the head, so Q and R evaluate
+        the policy that acts (the head learns in `update_policy`, not here), from Q' and R'
+        alone: Eq. 6's min cancels the overestimate of a max over Q, and a' = pi_g(s') takes
+        none, so the min would only pull the values down (below 0 on CartPole's goals).
         cfg.clip_target (beyond the paper): y_Q clipped to [0, gamma], where V_g lies.
         cfg.hindsight_bound (beyond the paper): y_Q <- max(y_Q, gamma^k) for the rows whose
         stored trajectory reached g k steps after (s, a) (`replay.store_episode`). In a
@@ -443,6 +473,8 @@ class Agent:
             eq5 = batch["terminal_goal"]
             a2 = np.where(eq5, np.argmax(ensemble_mean(target_s2), axis=-1), a2)
             clip = lambda online, target: np.where(eq5[:, None], target, np.minimum(online, target))
+        if self.pi is not None:  # the head's a' maximises nothing: no overestimate for a min to cancel
+            a2, clip = pi[B:], lambda online, target: target
         if cfg.distance_bins:  # beyond the paper: y_Q as a distribution of T (SoRB)
             target = self.distance_target(Q, at(online[:, B:], a2), at(target_s2, a2), a2,
                                           r_g == 1, batch["terminated"])
@@ -471,6 +503,30 @@ class Agent:
             polyak(self.average[0], self.params, cfg.average_rate)
             polyak(self.average[1], self.target_params, cfg.average_rate)
         return losses
+
+    # Beyond the paper: argmax_a Q ranks two actions by values that differ by a fraction of
+    # its fit error (gamma^12 against gamma^14 is 0.02), where a classifier of the action
+    # need only name the better one (RESULTS.md, "A policy head by hindsight imitation").
+    def update_policy(self, batch):
+        """One imitation step of the policy head (cfg.policy_head = K), GCSL's hindsight
+        imitation: on the rows of `batch` (`replay.reached_rows`) whose stored trajectory
+        went on from (s, a) to reach g within k <= K steps, the stored a is an action that
+        reaches g, and
+
+            L_pi = -(1/B) sum_i log pi(a_i | s_i, g_i),   pi = softmax of the head's outputs,
+
+        its gradient (pi - onehot(a)) / B on the outputs. Returns L_pi (None for no rows)."""
+        s, g, a = batch["s"], batch["g"], batch["a"]
+        if len(a) == 0:
+            return None
+        out, cache = self.pi.forward(self.inputs(s, g))
+        log_p = log_softmax(out)
+        rows = np.arange(len(a))
+        dy = np.exp(log_p)
+        dy[rows, a] -= 1.0
+        self.pi.backward(cache, dy / len(a))
+        self.pi_opt.step([self.pi.grad])
+        return float(-log_p[rows, a].mean())
 
     # Beyond the paper: one snapshot of the online networks carries the noise of its last
     # few hundred updates, and the planner reads a million pairs from it (RESULTS.md).
@@ -521,12 +577,13 @@ class Agent:
 
     def _networks(self):
         """The networks by the names that `save` gives them: Q, Q_target, R, R_target for
-        member 0, Q1, Q1_target, ... for the other members of an ensemble."""
+        member 0, Q1, Q1_target, ... for the other members of an ensemble, pi for the
+        policy head."""
         nets = {}
         for name, members in (("Q", self.Qs), ("R", self.Rs)):
             for k, net in enumerate(members):
                 nets.update({f"{name}{k or ''}": net.online, f"{name}{k or ''}_target": net.target})
-        return nets
+        return nets if self.pi is None else {**nets, "pi": self.pi}
 
     @classmethod
     def load(cls, path, **overrides):
@@ -561,8 +618,8 @@ class Agent:
             raise ValueError(f"{path}: {e}") from None
         missing = [name for name in agent._networks() if not isinstance(items.get(name), MLP)]
         if missing:
-            raise ValueError(f"{path}: AgentConfig.critics = {cfg.critics} needs the networks "
-                             f"{', '.join(missing)}, not in the file")
+            raise ValueError(f"{path}: AgentConfig.critics = {cfg.critics}, policy_head = "
+                             f"{cfg.policy_head} need the networks {', '.join(missing)}, not in the file")
         for name, net in agent._networks().items():
             if items[name].sizes != net.sizes:
                 raise ValueError(f"{path}: network {name} has sizes {items[name].sizes}, but Q's "
@@ -579,7 +636,8 @@ class Agent:
 def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, start=None):
     """One goal episode of Algorithm 1: reset (or, chaining, continue from the state
     `start`), choose g, run epsilon-greedy pi_g until g is reached or the episode ends
-    (or `max_steps`), an update after every step; then relabel and store.
+    (or `max_steps`), an update after every step (and with cfg.policy_head an imitation
+    step of the head); then relabel and store.
 
     Returns (steps, reached_goal, next_start): next_start is the state to continue from
     when the goal was reached and cfg.chain is set, else None (a terminal or
@@ -604,6 +662,8 @@ def goal_episode(env, agent, buffer, delta, rng, max_steps=None, learn=True, sta
         terminals.append(terminated)
         if learn and len(buffer) >= cfg.batch_size:
             agent.update(training_batch(buffer, cfg, rng, reach))
+            if agent.pi is not None:  # beyond the paper: the policy head's imitation step
+                agent.update_policy(reached_rows(buffer, cfg.policy_batch, cfg.policy_head, rng))
         hit = bool(reach(s, g))
         ended = terminated or truncated
         if hit or ended or (max_steps is not None and len(actions) >= max_steps):

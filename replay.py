@@ -9,7 +9,8 @@ stored as non-terminal, because "to maintain the Markovity, when making updates 
 treat terminating transitions due to timeout as non-terminating transitions" (Sec. 4.1).
 
 Beyond the paper, off by default: minibatch goals drawn from the buffer (`random_goals`)
-or from its terminal states (`terminal_goals`), and n-step rows (`n_step`).
+or from its terminal states (`terminal_goals`), n-step rows (`n_step`), and the rows a
+policy head imitates (`reached_rows`).
 """
 import numpy as np
 
@@ -125,6 +126,15 @@ def store_episode(buffer, states, actions, rewards, terminated, goal, K, rng, re
     real = T - t if reached(states[-1], goal) else 0
     reach_steps = np.where(source >= 0, source - t, real)
     buffer.add(states[:-1], actions, rewards, r_g, states[1:], goals, terminated, reach_steps)
+
+
+def reached_rows(buffer, n, max_k, rng):
+    """The hindsight-imitation minibatch of the policy head (`AgentConfig.policy_head`):
+    of n rows drawn uniformly, those whose stored trajectory reached their goal within
+    1 <= reach_steps <= max_k steps, as {"s", "g", "a"} (possibly none)."""
+    batch = buffer.sample(n, rng)
+    keep = (batch["reach_steps"] >= 1) & (batch["reach_steps"] <= max_k)
+    return {key: batch[key][keep] for key in ("s", "g", "a")}
 
 
 def random_goals(batch, buffer, p, rng, reached):

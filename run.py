@@ -92,6 +92,8 @@ class Experiment:
     next_state_model: bool = False  # `planner`'s pi_g one step ahead (AgentConfig.next_state_model)
     average_rate: float = 0.0    # `planner` evaluated with its weights' Polyak average
                                  # (AgentConfig.average_rate; CartPole's preset: 0.001)
+    policy_head: int = 0         # `planner`'s pi_g a classifier beside Q imitating the stored actions
+                                 # that reached g within K steps (AgentConfig.policy_head; 0: argmax Q)
     relative_goals: bool = False  # every UVFA reads (s, g - s): input handling, so both settings
     hindsight_bound: bool = False  # every y_Q >= gamma^k of its stored trajectory: a learner fix
                                    # the paper is silent on, so both settings (AgentConfig)
@@ -112,6 +114,13 @@ class Experiment:
                              "negative, --random-goals and --terminal-goals must lie in [0, 1]")
         if not 0 <= self.average_rate <= 1:
             raise ValueError(f"--average-rate must lie in [0, 1], got {self.average_rate}")
+        if self.policy_head < 0:
+            raise ValueError(f"--policy-head must be 0 (off) or a window K >= 1, got {self.policy_head}")
+        if self.policy_head and self.next_state_model:
+            raise ValueError("--policy-head and --next-state-model are two rules for pi_g: choose one")
+        if self.policy_head and self.distance_bins:
+            raise ValueError("--policy-head evaluates its policy without Eq. 6's min: not with "
+                             "--distance-bins, whose target takes it by distributions")
         if self.distance_bins == 1 or self.distance_bins < 0:
             raise ValueError(f"--distance-bins must be 0 or at least 2, got {self.distance_bins}")
         if self.reward_from_values and not self.terminal_waypoints:
@@ -148,7 +157,7 @@ PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, termin
              unclipped_terminal_goals=False, unclipped_r=False, terminal_waypoints=0, reward_from_values=False,
              spread=0, critics=1,
              batch_size=32, distance_bins=0, clip_target=False, act_on_target=False, n_step=1,
-             next_state_model=False, average_rate=0.0, planner="paper")
+             next_state_model=False, average_rate=0.0, policy_head=0, planner="paper")
 
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
@@ -373,7 +382,8 @@ def make_config(exp, method):
                        critics=exp.critics, batch_size=exp.batch_size,
                        distance_bins=exp.distance_bins, clip_target=exp.clip_target,
                        act_on_target=exp.act_on_target, n_step=exp.n_step,
-                       next_state_model=exp.next_state_model, average_rate=exp.average_rate)
+                       next_state_model=exp.next_state_model, average_rate=exp.average_rate,
+                       policy_head=exp.policy_head)
 
 
 def plan_config(exp, method):
@@ -829,6 +839,9 @@ def parse_settings(argv):
                    "default 0.001; 0: off)")
     p.add_argument("--n-step", type=int, help="`planner`'s targets over up to n stored steps "
                    "(beyond the paper; 1: the paper's one-step TD)")
+    p.add_argument("--policy-head", type=int, metavar="K",
+                   help="`planner`'s pi_g a classifier beside Q, imitating the stored actions that "
+                        "reached their goal within K steps (beyond the paper; 0: argmax Q)")
     p.add_argument("--relative-goals", action="store_true", default=None,
                    help="the UVFAs read (s, g - s) instead of (s, g), in the paper's setting too")
     p.add_argument("--hindsight-bound", action="store_true", default=None,

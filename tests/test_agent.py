@@ -152,7 +152,7 @@ def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_o
     E[gamma^T]) unless reward_scale says otherwise. Rows of an n-step batch (its "steps"
     m, `replay.n_step`) have gamma^m for gamma. clipped_r=False: y_R from R' alone at
     Eq. 6's a' (AgentConfig.unclipped_r); default: as `clipped`. pi = (pi_g(s), pi_g(s')):
-    the actions of R's mask and Eq. 6's a'; default: argmax_a Q."""
+    the actions of R's mask and of a' (Eq. 6; Eq. 5 too); default: argmax_a Q."""
     gamma = agent.cfg.gamma
     if "steps" in batch:
         gamma = gamma ** batch["steps"].astype(np.float64)
@@ -168,7 +168,7 @@ def hand_targets(agent, batch, clipped, done=None, goal_conditioned=True, mask_o
         a1 = np.argmax(Qn, axis=1) if pi is None else pi[1]
         boot_q = np.minimum(Qn[rows, a1], Qt[rows, a1])
     else:
-        a1 = np.argmax(Qt, axis=1)
+        a1 = np.argmax(Qt, axis=1) if pi is None else pi[1]
         boot_q = Qt[rows, a1]
     if reward_scale is None:
         reward_scale = gamma if goal_conditioned else 1.0
@@ -1107,7 +1107,7 @@ def test_a_distributional_agent_plans_saves_and_loads(tmp_path):
 
 
 def test_distance_bins_refuse_the_baseline_bad_counts_and_a_clipped_target():
-    with pytest.raises(ValueError, match="distance_bins is for goal reaching"):
+    with pytest.raises(ValueError, match="distance_bins and policy_head are for goal reaching"):
         Agent(STATE_DIM, N_ACTIONS, AgentConfig(distance_bins=4), np.random.default_rng(0),
               goal_conditioned=False)
     for bad in (1, -2, 2.5, True):
@@ -1214,6 +1214,114 @@ def test_the_next_state_model_is_saved_and_loaded_with_the_agent(tmp_path):
     assert sorted(arrays) == ["waypoints"]
     x = np.random.default_rng(1).normal(size=(32, 2 * STATE_DIM)).astype(np.float32)
     np.testing.assert_array_equal(loaded.model_actions(x), agent.model_actions(x))
+
+
+# ---- beyond the paper: a policy head by hindsight imitation (AgentConfig.policy_head) ---------
+
+def head_inputs(seed, n=3 * B):
+    rng = np.random.default_rng(seed + 2000)
+    return (rng.normal(size=(n, 2 * STATE_DIM)).astype(np.float32),
+            rng.integers(N_ACTIONS, size=n).astype(np.int64))
+
+
+def test_the_heads_cross_entropy_gradient_is_the_numerical_one():
+    """Agent.update_policy: L_pi = -(1/B) sum_i log pi(a_i | s_i, g_i), pi the softmax of the
+    head's outputs; the loss it returns is L_pi before the step and the gradient it steps
+    on is the central-difference gradient of L_pi."""
+    agent = make_agent(True, 4, policy_head=3)
+    x, a = head_inputs(4)
+    net = float64_clone(agent.pi)
+
+    def ce():
+        z = net(x)
+        return -np.mean(z[np.arange(len(a)), a] - np.log(np.exp(z).sum(1)))
+
+    want, expected = ce(), central_difference(net, ce)
+    loss = agent.update_policy({"s": x[:, :STATE_DIM], "g": x[:, STATE_DIM:], "a": a})
+    assert loss == pytest.approx(want, rel=1e-5)
+    np.testing.assert_allclose(agent.pi.grad, expected, rtol=1e-3, atol=1e-6)
+    assert agent.update_policy({k: v[:0] for k, v in dict(s=x, g=x, a=a).items()}) is None
+
+
+def test_imitation_steps_fit_the_labelled_actions():
+    """Repeated imitation steps on one labelled set drive pi_g to name each row's action:
+    the head classifies, it is not a regression of values (24 rows, 3 actions)."""
+    cfg = AgentConfig(hidden=(64,), lr=1e-2, policy_head=3)
+    agent = Agent(STATE_DIM, N_ACTIONS, cfg, np.random.default_rng(5))
+    x, a = head_inputs(5)
+    batch = {"s": x[:, :STATE_DIM], "g": x[:, STATE_DIM:], "a": a}
+    first = agent.update_policy(batch)
+    for _ in range(300):
+        last = agent.update_policy(batch)
+    assert last < 0.1 * first
+    np.testing.assert_array_equal(agent.greedy_actions(agent.inputs(batch["s"], batch["g"])), a)
+
+
+@settings(deadline=None, max_examples=25)
+@given(seed=st.integers(0, 2**31 - 1), clipped=st.booleans())
+def test_with_a_head_q_and_r_learn_the_values_of_the_heads_policy(seed, clipped):
+    """pi_g(s) = argmax_a pi(a | s, g) wherever the agent acts or plans (`act`,
+    `policy_values`, V_g = Q(s, pi_g(s), g)), and in the update Eq. 6's a' = pi_g(s') and
+    R's mask 1[a = pi_g(s)] are the head's, so Q and R evaluate the policy that acts,
+    bootstrapping from Q' and R' alone (Eq. 5's targets at the head's a'), clipped or not."""
+    agent = make_agent(clipped, seed % 1000, policy_head=3)
+    batch = make_batch(agent, seed)
+    x = np.concatenate([batch["s"], batch["g"]], 1)
+    x2 = np.concatenate([batch["s2"], batch["g"]], 1)
+    head = np.argmax(agent.pi(x), 1), np.argmax(agent.pi(x2), 1)
+    actions, V = agent.policy_values(x)
+    np.testing.assert_array_equal(actions, head[0])
+    np.testing.assert_array_equal(V, agent.Q.online(x)[np.arange(B), head[0]])
+    assert [agent.act(s, g) for s, g in zip(batch["s"], batch["g"])] == list(head[0])
+    exp = hand_targets(agent, batch, False, pi=head)
+    losses = agent.update(batch)
+    np.testing.assert_allclose(losses["loss_q"], exp["loss_q"], rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(losses["loss_r"], exp["loss_r"], rtol=1e-5, atol=1e-8)
+
+
+def test_the_head_is_saved_and_loaded_with_the_agent(tmp_path):
+    agent = make_agent(True, 6, policy_head=2)
+    agent.save(tmp_path / "a.npz")
+    loaded, _ = Agent.load(tmp_path / "a.npz")
+    assert loaded.cfg.policy_head == 2
+    np.testing.assert_array_equal(loaded.pi.flat, agent.pi.flat)
+    x, _ = head_inputs(6)
+    np.testing.assert_array_equal(loaded.greedy_actions(x), agent.greedy_actions(x))
+    assert make_agent(True, 6).pi is None  # the paper's pi_g: no head
+
+
+@pytest.mark.parametrize("options, message", [
+    (dict(policy_head=-1), "policy_head must be an integer >= 0"),
+    (dict(policy_head=True), "policy_head must be an integer >= 0"),
+    (dict(policy_head=3, policy_batch=0), "policy_batch >= 1"),
+    (dict(policy_head=3, next_state_model=True), "two rules for pi_g"),
+    (dict(policy_head=3, distance_bins=10), "without Eq. 6's min")])
+def test_policy_head_settings_that_mean_nothing_are_refused(options, message):
+    with pytest.raises(ValueError, match=message):
+        AgentConfig(**options)
+    with pytest.raises(ValueError, match="the baseline has no goals"):
+        Agent(STATE_DIM, N_ACTIONS, AgentConfig(policy_head=3), np.random.default_rng(0),
+              goal_conditioned=False)
+
+
+def test_goal_episodes_take_an_imitation_step_after_every_update(monkeypatch):
+    """goal_episode with cfg.policy_head: one imitation step per TD update, on the rows
+    `replay.reached_rows` keeps (reached their goal within K steps)."""
+    env = gym.make("CartPole-v1")
+    cfg = AgentConfig(hidden=(16,), batch_size=4, policy_head=2, policy_batch=64)
+    agent = Agent(4, 2, cfg, np.random.default_rng(0))
+    buffer, rng = ReplayBuffer(500, 4), np.random.default_rng(1)
+    delta = np.full(4, 0.05, np.float32)
+    calls, seen = {"update": 0}, []
+    update, update_policy = agent.update, agent.update_policy
+    monkeypatch.setattr(agent, "update", lambda b: calls.__setitem__("update", calls["update"] + 1) or update(b))
+    monkeypatch.setattr(agent, "update_policy", lambda b: seen.append(b) or update_policy(b))
+    while len(buffer) < 200:
+        goal_episode(env, agent, buffer, delta, rng)
+    assert calls["update"] == len(seen) > 0
+    assert sum(len(b["a"]) for b in seen) > 0
+    for b in seen:
+        assert len(b["a"]) <= 64 and set(b) == {"s", "g", "a"}
 
 
 # ---- the weights' average (AgentConfig.average_rate, beyond the paper) -----------------------

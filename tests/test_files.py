@@ -252,7 +252,7 @@ def test_agent_load_of_an_ensemble_round_trip_and_a_missing_member(tmp_path):
         np.testing.assert_array_equal(got, want)
     items = {k: v for k, v in agent._networks().items() if k != "R2"}
     mlp.save(tmp_path / "m.npz", **items, config=json.dumps(asdict(agent.cfg)))
-    assert "critics = 3 needs the networks R2" in _load_error(tmp_path / "m.npz")
+    assert "critics = 3, policy_head = 0 need the networks R2" in _load_error(tmp_path / "m.npz")
 
 
 def test_agent_load_round_trip_is_exact(tmp_path):

@@ -33,7 +33,9 @@ Two options beyond the paper, off by default (`AgentConfig.clip_target`, y_Q cli
 [0, gamma] as HER clips its targets; `act_on_target`, pi_g and V_g read from the targets
 Q'), together meet both bounds on the 11 x 11 grid (the last test). SoRB's distributional
 critic (`AgentConfig.distance_bins`) meets the return bound on the point mass, not the V
-bound (a strict expected failure).
+bound (a strict expected failure). The policy head (`AgentConfig.policy_head`, pi_g a classifier
+imitating the stored actions that reached g within 3 steps) meets both bounds on the 7 x 7
+grid and neither on the point mass (a strict expected failure).
 
 The learner tests are marked `learner` and left out of the suite (`pytest -m learner`
 runs them, about 30 s of CPU): training goes another way on another BLAS kernel, and
@@ -434,3 +436,32 @@ def test_learner_with_both_options_reaches_larger_grid_goals_optimally(monkeypat
     got = learner_against_optimum(grid, agent, GRID_DELTA, grid_values, 1000)
     assert got["v_error"] <= V_ERROR, got
     assert got["share"] >= RETURN_SHARE, got
+
+
+@pytest.mark.learner
+def test_learner_with_a_policy_head_reaches_grid_goals_optimally(monkeypatch):
+    """The policy head beyond the paper (AgentConfig.policy_head = 3: pi_g a classifier
+    imitating the stored actions that reached g within 3 steps, Q and R evaluating it) on
+    the 7 x 7 grid after GRID_STEPS steps: both bounds of the scalar test (measured on
+    seed 0: share 1.00, V error 0.0034)."""
+    grid = GridWorld()
+    monkeypatch.setattr(gcplan, "sample_goal", cell_goal(grid.half))
+    agent = train(grid, GRID_DELTA, GRID_STEPS, 0, cfg=AgentConfig(hidden=HIDDEN, policy_head=3))
+    got = learner_against_optimum(grid, agent, GRID_DELTA, grid_values, 1000)
+    assert got["v_error"] <= V_ERROR, got
+    assert got["share"] >= RETURN_SHARE, got
+
+
+@pytest.mark.learner
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+    "a weakness of the head's labels: after 20k steps (seed 0) its pi_g collects 0.896 of the "
+    "optimum (greedy on Q: 0.81), mean |V_g - V*_g| = 0.023 on reachable goals (seeds 1, 2: "
+    "0.77, 0.94 and 0.022, 0.019); a hindsight action reaches g, not always by the fewest steps"))
+def test_learner_with_a_policy_head_reaches_point_mass_goals_optimally():
+    """The policy head (AgentConfig.policy_head = 3) on the point mass: the bounds of the
+    scalar test."""
+    env = PointMass()
+    agent = train(env, POINT_DELTA, POINT_STEPS, 0, cfg=AgentConfig(hidden=HIDDEN, policy_head=3))
+    got = learner_against_optimum(env, agent, POINT_DELTA, point_values, 1000)
+    assert got["share"] >= RETURN_SHARE, got
+    assert got["v_error"] <= V_ERROR, got

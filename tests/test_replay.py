@@ -5,8 +5,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gcplan import reached
-from replay import (ReplayBuffer, farthest_points, her_goals, n_step, random_goals, store_episode,
-                    terminal_goals, trajectory_pairs)
+from replay import (ReplayBuffer, farthest_points, her_goals, n_step, random_goals, reached_rows,
+                    store_episode, terminal_goals, trajectory_pairs)
 
 
 # ---- ring buffer ---------------------------------------------------------------------------
@@ -520,3 +520,22 @@ def test_n_step_rows_are_the_walk_along_the_stored_trajectory(capacity, n, seed,
     if n == 1:
         for key in ("r", "s2", "r_g", "terminated"):
             np.testing.assert_array_equal(batch[key], before[key], err_msg=key)
+
+
+@settings(deadline=None, max_examples=50)
+@given(seed=st.integers(0, 2**32 - 1), max_k=st.integers(1, 12), n=st.integers(1, 300))
+def test_reached_rows_are_the_drawn_rows_that_reached_their_goal_within_k(seed, max_k, n):
+    """The policy head's rows: of n rows drawn as `sample` draws them, exactly those with
+    1 <= reach_steps <= max_k, their s, g and a as stored."""
+    rng = np.random.default_rng(seed)
+    buf = ReplayBuffer(50, 2)
+    k = rng.integers(0, 15, size=50)
+    buf.add(rng.normal(size=(50, 2)), rng.integers(3, size=50), np.zeros(50), np.zeros(50),
+            rng.normal(size=(50, 2)), rng.normal(size=(50, 2)), np.zeros(50, bool), k)
+    idx = buf.sample(n, np.random.default_rng(seed))["idx"]
+    got = reached_rows(buf, n, max_k, np.random.default_rng(seed))
+    keep = idx[(k[idx] >= 1) & (k[idx] <= max_k)]
+    assert set(got) == {"s", "g", "a"}
+    np.testing.assert_array_equal(got["s"], buf.s[keep])
+    np.testing.assert_array_equal(got["g"], buf.g[keep])
+    np.testing.assert_array_equal(got["a"], buf.a[keep])

@@ -298,10 +298,11 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
      False),
     (["--unclipped-r"], "unclipped_r", True, False),
     (["--next-state-model"], "next_state_model", True, False),
-    (["--average-rate", "0.01"], "average_rate", 0.01, 0.0)])
+    (["--average-rate", "0.01"], "average_rate", 0.01, 0.0),
+    (["--policy-head", "3"], "policy_head", 3, 0)])
 def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, paper):
     """--clip-target, --act-on-target, --batch-size, --distance-bins, --terminal-goals,
-    --unclipped-r, --next-state-model and --average-rate:
+    --unclipped-r, --next-state-model, --average-rate and --policy-head:
     beyond the paper, so the paper's
     setting is trained beside; only `planner`'s AgentConfig has them, the paper's and
     DQN's keep the paper's value."""
@@ -363,6 +364,9 @@ def test_learner_fixes_hold_for_both_goal_conditioned_settings(tmp_path, flag):
     (["cartpole", "--terminal-waypoints", "-1"], "--terminal-waypoints and --jobs must not be negative"),
     (["cartpole", "--distance-bins", "40", "--clip-target"], "--clip-target clips a scalar y_Q"),
     (["cartpole", "--distance-bins", "40", "--hindsight-bound"], "--hindsight-bound raises a scalar y_Q"),
+    (["cartpole", "--policy-head", "-1"], "--policy-head must be 0 (off) or a window K >= 1"),
+    (["cartpole", "--policy-head", "3", "--next-state-model"], "two rules for pi_g"),
+    (["cartpole", "--policy-head", "3", "--distance-bins", "40"], "not with --distance-bins"),
     (["cartpole", "--out", "/proc/not-here"], "is not writable"),
 ])
 def test_bad_input_is_a_one_line_error(args, message):
