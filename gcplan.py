@@ -468,13 +468,14 @@ class Agent:
         # pi_g(s) and pi_g(s'), 2B rows: the pi_g the agent acts and plans with, so Q and R
         # learn the values of the policy that reads them (with cfg.next_state_model its rule)
         pi = self.greedy_actions(x, online)
-        a2 = pi[B:] if cfg.clipped else np.argmax(ensemble_mean(target_s2), axis=-1)  # a'
-        if cfg.clipped and cfg.unclipped_terminal_goals and "terminal_goal" in batch:
-            eq5 = batch["terminal_goal"]
-            a2 = np.where(eq5, np.argmax(ensemble_mean(target_s2), axis=-1), a2)
-            clip = lambda online, target: np.where(eq5[:, None], target, np.minimum(online, target))
         if self.pi is not None:  # the head's a' maximises nothing: no overestimate for a min to cancel
             a2, clip = pi[B:], lambda online, target: target
+        else:
+            a2 = pi[B:] if cfg.clipped else np.argmax(ensemble_mean(target_s2), axis=-1)  # a'
+            if cfg.clipped and cfg.unclipped_terminal_goals and "terminal_goal" in batch:
+                eq5 = batch["terminal_goal"]
+                a2 = np.where(eq5, np.argmax(ensemble_mean(target_s2), axis=-1), a2)
+                clip = lambda online, target: np.where(eq5[:, None], target, np.minimum(online, target))
         if cfg.distance_bins:  # beyond the paper: y_Q as a distribution of T (SoRB)
             target = self.distance_target(Q, at(online[:, B:], a2), at(target_s2, a2), a2,
                                           r_g == 1, batch["terminated"])
