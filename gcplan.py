@@ -61,9 +61,9 @@ class AgentConfig:
                                         # (SoRB's distributional critic); 0: the paper's scalar
     n_step: int = 1                     # targets over up to n stored steps (`replay.n_step`);
                                         # 1: the paper's one-step TD (Eq. 4-6)
-    next_state_model: bool = False      # pi_g (acting, planning and the update's) reads V_g one step
-                                        # ahead through a linear model of the next state fit on
-                                        # the buffer (`Agent.model_actions`)
+    next_state_model: int = 0           # k >= 1: pi_g (acting, planning and the update's) reads V_g
+                                        # k steps ahead through a linear model of the next state
+                                        # fit on the buffer (`Agent.model_actions`); 0: off
     hindsight_bound: bool = False       # y_Q >= gamma^k where the row's own trajectory reached g
                                         # k steps on (`Agent.update`; both settings: the paper is
                                         # silent on it)
@@ -112,6 +112,9 @@ class AgentConfig:
              and self.policy_head >= 0 and self.policy_batch >= 1,
              f"policy_head must be an integer >= 0 and policy_batch >= 1, got "
              f"{self.policy_head!r}, {self.policy_batch!r}"),
+            (isinstance(self.next_state_model, int) and self.next_state_model >= 0,
+             f"next_state_model must be an integer k >= 0 (steps read ahead; 0: off), got "
+             f"{self.next_state_model!r}"),
             (not (self.policy_head and self.next_state_model),
              "policy_head and next_state_model are two rules for pi_g: choose one"),
             (not (self.policy_head and self.distance_bins),
@@ -394,20 +397,31 @@ class Agent:
         self.model, self.delta = M.astype(np.float32), np.asarray(delta, np.float32)
 
     def model_actions(self, x):
-        """pi_g(s) read one step ahead, for rows x = inputs(s, g): Q(s, a, g) = gamma if s'
-        reaches g, else gamma V_g(s') (Sec. 3.2's E[gamma^T]), with the model's s' = f_a(s)
-        (`fit_model`),
+        """pi_g(s) read k = cfg.next_state_model steps ahead, for rows x = inputs(s, g).
+        Over the A^k action sequences a_1 .. a_k through the model's s_t = f_{a_t}(s_{t-1})
+        (`fit_model`), a sequence's E[gamma^T] (Sec. 3.2) is gamma^t where s_t is the first
+        to reach g, else gamma^k V_g(s_k); divided by gamma,
 
-            pi_g(s) = argmax_a  1 if f_a(s) reaches g, else V_g(f_a(s)),
+            pi_g(s) = a_1 of argmax_{a_1 .. a_k}  gamma^(t-1) if s_t first reaches g (t <= k),
+                                                  else gamma^(k-1) V_g(s_k),
 
-        V_g(s') = max_b Q(s', b, g) (the members' mean)."""
-        d = self.state_dim
+        V_g(s') = max_b Q(s', b, g) (the members' mean). k = 1: argmax_a of 1 if f_a(s)
+        reaches g, else V_g(f_a(s))."""
+        d, k, gamma = self.state_dim, self.cfg.next_state_model, self.cfg.gamma
         s, g = x[:, :d], x[:, d:]
         g = g + s if self.cfg.relative_goals else g
-        S2 = np.concatenate([s, np.ones((len(s), 1), s.dtype)], 1) @ self.model  # (A, n, d)
-        ahead = np.stack([self.q_values(S2[a], g).max(axis=1) for a in range(self.n_actions)], 1)
-        ahead[reached(np.moveaxis(S2, 0, 1), g[:, None], self.delta)] = 1.0
-        return np.argmax(ahead, axis=1)
+        S = s[None]  # (sequences, rows, d); a sequence's index: a_t * A^(t-1) + ... + a_1
+        value = np.zeros((1, len(s)), np.float32)
+        done = np.zeros((1, len(s)), bool)
+        for t in range(1, k + 1):
+            S = np.concatenate([S, np.ones(S.shape[:2] + (1,), S.dtype)], 2) @ self.model[:, None]
+            S = S.reshape(-1, *s.shape)  # (A, sequences, rows, d) -> (A * sequences, rows, d)
+            value, done = np.tile(value, (self.n_actions, 1)), np.tile(done, (self.n_actions, 1))
+            hit = ~done & reached(S, g, self.delta)
+            value[hit], done = gamma ** (t - 1), done | hit
+        ahead = ~done  # only the sequences that reach g nowhere on the way need V_g at their end
+        value[ahead] = gamma ** (k - 1) * self.q_values(S[ahead], np.broadcast_to(g, S.shape)[ahead]).max(axis=1)
+        return np.argmax(value.reshape(-1, self.n_actions, len(s)).max(axis=0), axis=0)
 
     def update(self, batch):
         """The update step of Algorithm 1 on one minibatch; returns the losses.

@@ -89,7 +89,7 @@ class Experiment:
     clip_target: bool = False    # `planner`'s y_Q clipped to [0, gamma] (AgentConfig.clip_target)
     act_on_target: bool = False  # `planner`'s pi_g and V_g read from Q' (AgentConfig.act_on_target)
     n_step: int = 1              # `planner`'s targets over up to n stored steps (AgentConfig.n_step)
-    next_state_model: bool = False  # `planner`'s pi_g one step ahead (AgentConfig.next_state_model)
+    next_state_model: int = 0    # `planner`'s pi_g read k steps ahead (AgentConfig.next_state_model)
     average_rate: float = 0.0    # `planner` evaluated with its weights' Polyak average
                                  # (AgentConfig.average_rate; CartPole's preset: 0.001)
     policy_head: int = 0         # `planner`'s pi_g a classifier beside Q imitating the stored actions
@@ -116,6 +116,9 @@ class Experiment:
             raise ValueError(f"--average-rate must lie in [0, 1], got {self.average_rate}")
         if self.policy_head < 0:
             raise ValueError(f"--policy-head must be 0 (off) or a window K >= 1, got {self.policy_head}")
+        if self.next_state_model < 0:
+            raise ValueError(f"--next-state-model must be 0 (off) or k >= 1 steps ahead, got "
+                             f"{self.next_state_model}")
         if self.policy_head and self.next_state_model:
             raise ValueError("--policy-head and --next-state-model are two rules for pi_g: choose one")
         if self.policy_head and self.distance_bins:
@@ -157,7 +160,7 @@ PAPER = dict(goals="local", chain=False, her_window=10, random_goals=0.0, termin
              unclipped_terminal_goals=False, unclipped_r=False, terminal_waypoints=0, reward_from_values=False,
              spread=0, critics=1,
              batch_size=32, distance_bins=0, clip_target=False, act_on_target=False, n_step=1,
-             next_state_model=False, average_rate=0.0, policy_head=0, planner="paper")
+             next_state_model=0, average_rate=0.0, policy_head=0, planner="paper")
 
 PRESETS = {
     "cartpole": dict(steps=50_000, eval_every=10_000, seeds=3, **BEYOND),
@@ -836,9 +839,10 @@ def parse_settings(argv):
                    help="`planner`'s y_Q clipped to V_g's range [0, gamma] (beyond the paper)")
     p.add_argument("--act-on-target", action="store_true", default=None,
                    help="`planner`'s pi_g and V_g read from the target networks Q' (beyond the paper)")
-    p.add_argument("--next-state-model", action="store_true", default=None,
-                   help="`planner`'s pi_g(s) = argmax_a V_g(f_a(s)), f_a a linear model of the "
-                   "next state fit on the buffer (beyond the paper)")
+    p.add_argument("--next-state-model", type=int, nargs="?", const=1, metavar="K",
+                   help="`planner`'s pi_g reads V_g K steps ahead (alone: 1) through f_a, a linear "
+                   "model of the next state fit on the buffer: K = 1 argmax_a V_g(f_a(s)) "
+                   "(beyond the paper; 0: off)")
     p.add_argument("--average-rate", type=float, help="`planner` evaluated, planned and saved "
                    "with a Polyak average of its weights at this rate (beyond the paper; CartPole's "
                    "default 0.001; 0: off)")

@@ -1,5 +1,7 @@
 """Tests of the goal-conditioned agent (gcplan.py): reach test, goal sampling, the TD update
 of Algorithm 1 checked against hand-computed targets, and a short CartPole integration run."""
+import itertools
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -1178,6 +1180,41 @@ def test_model_actions_choose_the_best_value_one_step_ahead(seed, sign):
     np.testing.assert_array_equal(a, expected)
     np.testing.assert_array_equal(V, _Values(sign)(x)[np.arange(len(x)), a])
     assert [agent.act(*row) for row in zip(s, g)] == list(expected)
+
+
+@settings(deadline=None, max_examples=25)
+@given(seed=st.integers(0, 2**31 - 1), k=st.integers(1, 4), sign=st.sampled_from([-1.0, 1.0]))
+def test_model_actions_k_steps_ahead_take_the_first_action_of_the_best_sequence(seed, k, sign):
+    """next_state_model = k: against every action sequence a_1 .. a_k enumerated one by one
+    (float64), valued gamma^(t-1) where s_t = f_{a_t}(s_{t-1}) first reaches g and else
+    gamma^(k-1) V_g(s_k), the chosen action's best sequence is worth the best of all (within
+    float32 rounding: the model's products may round differently on another kernel)."""
+    rng = np.random.default_rng(seed)
+    agent = make_agent(True, 1, next_state_model=k)
+    agent.model = (np.eye(STATE_DIM + 1, STATE_DIM)
+                   + rng.normal(0, 0.5, size=(N_ACTIONS, STATE_DIM + 1, STATE_DIM))).astype(np.float32)
+    agent.model[1, :STATE_DIM] = 0  # f_1(s) = the bias row: g there is reached by a_t = 1
+    agent.delta = np.full(STATE_DIM, 0.5, np.float32)
+    agent.acting = lambda: [_Values(sign)]
+    s = rng.normal(size=(48, STATE_DIM)).astype(np.float32)
+    g = rng.normal(size=(48, STATE_DIM)).astype(np.float32)
+    g[:16] = agent.model[1, STATE_DIM]
+    M, gamma = agent.model.astype(np.float64), agent.cfg.gamma
+    best = np.full((len(s), N_ACTIONS), -np.inf)
+    for seq in itertools.product(range(N_ACTIONS), repeat=k):
+        state, value, done = s.astype(np.float64), np.zeros(len(s)), np.zeros(len(s), bool)
+        for t, a in enumerate(seq, 1):
+            state = np.c_[state, np.ones(len(s))] @ M[a]
+            hit = ~done & (np.sum(((state - g) / 0.5) ** 2, axis=1) <= 1.0)
+            value[hit], done = gamma ** (t - 1), done | hit
+        leaf = sign * np.sum((state - g) ** 2, axis=1)
+        value = np.where(done, value, gamma ** (k - 1) * leaf)
+        best[:, seq[0]] = np.maximum(best[:, seq[0]], value)
+    chosen = agent.model_actions(np.concatenate([s, g], axis=1))
+    np.testing.assert_allclose(best[np.arange(len(s)), chosen], best.max(axis=1), rtol=1e-5, atol=1e-5)
+    assert np.all(best[:16, 1] == 1.0)  # on those rows a_1 = 1 reaches g at once
+    with pytest.raises(ValueError, match="next_state_model must be an integer k >= 0"):
+        AgentConfig(next_state_model=-1)
 
 
 @settings(deadline=None, max_examples=25)

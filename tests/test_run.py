@@ -298,6 +298,7 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
      False),
     (["--unclipped-r"], "unclipped_r", True, False),
     (["--next-state-model"], "next_state_model", True, False),
+    (["--next-state-model", "4"], "next_state_model", 4, 0),
     (["--average-rate", "0.01"], "average_rate", 0.01, 0.0),
     (["--policy-head", "3"], "policy_head", 3, 0)])
 def test_learner_options_reach_planner_alone(tmp_path, flags, field, value, paper):
@@ -366,6 +367,7 @@ def test_learner_fixes_hold_for_both_goal_conditioned_settings(tmp_path, flag):
     (["cartpole", "--distance-bins", "40", "--hindsight-bound"], "--hindsight-bound raises a scalar y_Q"),
     (["cartpole", "--policy-head", "-1"], "--policy-head must be 0 (off) or a window K >= 1"),
     (["cartpole", "--policy-head", "3", "--next-state-model"], "two rules for pi_g"),
+    (["cartpole", "--next-state-model", "-1"], "--next-state-model must be 0 (off) or k >= 1"),
     (["cartpole", "--policy-head", "3", "--distance-bins", "40"], "not with --distance-bins"),
     (["cartpole", "--out", "/proc/not-here"], "is not writable"),
 ])
