@@ -648,11 +648,13 @@ def draw_calibration(table, out, env_name):
     return ["calibration.png"]
 
 
-def draw_figures(table, out, env_name, policy_head=0):
+def draw_figures(table, out, env_name, settings=None):
     """The paper's panels, x = training steps: per method the mean over seeds and a band
     of +-1 std within the seeds' range (`_curve`); each line names its method and seeds.
-    With the run's --policy-head K, `planner`'s lines that name TD3's min (which the head's
-    update does not take, `Agent.update`) name the head instead."""
+    `planner`'s lines of its UVFA name its pi_g where the run's settings (a dict of
+    Experiment) make it other than argmax_a Q: --next-state-model K, or --policy-head K,
+    whose update takes no TD3 min (`Agent.update`)."""
+    head, ahead = (settings or {}).get("policy_head", 0), (settings or {}).get("next_state_model", 0)
     written = []
     ablation = any(m.startswith("planner:") and m != "planner:paper" for m, _ in table)
     for name, title, ylabel, lines in FIGURES:
@@ -664,9 +666,11 @@ def draw_figures(table, out, env_name, policy_head=0):
         if len(present) > 10:  # beyond the default cycle's 10 colours, none repeats
             ax.set_prop_cycle(color=_pyplot().cm.tab20.colors)
         for method, metric, label in present:
-            if policy_head and method == "planner" and "TD3" in label:  # Eq. 5's targets then
+            if method == "planner" and "TD3" in label and head:
                 label = label.replace(" with TD3 correction", "").replace("with TD3", "UVFA")
-                label += f", pi_g a policy head (K = {policy_head})"
+                label += f", pi_g a policy head (K = {head})"
+            elif method == "planner" and "TD3" in label and ahead:
+                label += f", pi_g read {int(ahead)} step{'s' if ahead > 1 else ''} ahead"
             x, mean, lo, hi = _curve(table[(method, metric)])
             span += [x[0], x[-1]]
             line, = ax.plot(x, mean, "--" if metric.endswith("_est") else "-",
@@ -713,7 +717,7 @@ def write_report(out, config):
     else:
         status = (("interrupted, " if config.get("interrupted") else "")
                   + (f"{len(failed)} failed, " if failed else "") + f"{config['wall_seconds'] / 60:.1f} min")
-    figures = draw_figures(table, out, settings["env"], settings.get("policy_head", 0))
+    figures = draw_figures(table, out, settings["env"], settings)
     text = (f"# {ENVS[settings['env']]}: {seeds} seeds x {settings['steps']} steps ({status})\n\n"
             + summarize(table))
     if failed:

@@ -544,23 +544,29 @@ def test_figures_label_every_line_by_method_and_seeds_and_bands_stay_in_0_500(tm
     assert all(0 <= b.min() and b.max() <= 500 for b in bands)
 
 
-def test_figures_name_the_policy_head_where_a_label_would_claim_td3(tmp_path, monkeypatch):
-    """With --policy-head 3, `planner`'s targets take no min (Agent.update): its lines that
-    say "TD3" name the head instead; the paper's setting and the bound keep their labels."""
+def test_figures_name_planner_s_pi_g_where_it_is_not_argmax_q(tmp_path, monkeypatch):
+    """--policy-head 3: `planner`'s targets take no min (Agent.update), so its lines that say
+    "TD3" name the head instead; --next-state-model 4: they name the lookahead. The paper's
+    setting and the bound keep their labels."""
     drawn = {}
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, path, **kw: drawn.update(
         {os.path.basename(path): [t.get_text() for t in fig.axes[0].get_legend().get_texts()]}))
     curve = {0: ([100, 200], [0.01, 0.02])}
     table = {(m, k): curve for m, k in [("planner", "gc_return"), ("planner_paper", "gc_return"),
                                         ("planner", "gc_return_best"), ("planner", "gc_value_est")]}
-    for head, expected in [(0, "planner, UVFA with TD3 correction (1 seeds)"),
-                           (3, "planner, UVFA, pi_g a policy head (K = 3) (1 seeds)")]:
-        run.draw_figures(table, str(tmp_path), "cartpole", policy_head=head)
+    for settings, expected, td3 in [
+            (None, "planner, UVFA with TD3 correction (1 seeds)", True),
+            (dict(policy_head=3), "planner, UVFA, pi_g a policy head (K = 3) (1 seeds)", False),
+            (dict(next_state_model=4),
+             "planner, UVFA with TD3 correction, pi_g read 4 steps ahead (1 seeds)", True),
+            (dict(next_state_model=True),
+             "planner, UVFA with TD3 correction, pi_g read 1 step ahead (1 seeds)", True)]:
+        run.draw_figures(table, str(tmp_path), "cartpole", settings)
         assert drawn["gc_return.png"][0] == expected
         assert drawn["gc_return.png"][1:3] == [
             "planner_paper, UVFA, the paper's setting (1 seeds)",
             "planner, best possible, lower bound (search over the whole episode) (1 seeds)"]
-        assert ("TD3" in drawn["bias_gc.png"][0]) == (head == 0)
+        assert ("TD3" in drawn["bias_gc.png"][0]) == td3
 
 
 # ---- bench -------------------------------------------------------------------------------
