@@ -297,7 +297,7 @@ def test_an_ensemble_is_beyond_the_paper_and_leaves_the_baselines_alone():
     (["--terminal-goals", "0.25", "--unclipped-terminal-goals"], "unclipped_terminal_goals", True,
      False),
     (["--unclipped-r"], "unclipped_r", True, False),
-    (["--next-state-model"], "next_state_model", True, False),
+    (["--next-state-model"], "next_state_model", 1, 0),  # alone: one step ahead
     (["--next-state-model", "4"], "next_state_model", 4, 0),
     (["--average-rate", "0.01"], "average_rate", 0.01, 0.0),
     (["--policy-head", "3"], "policy_head", 3, 0)])
