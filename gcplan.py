@@ -64,6 +64,7 @@ class AgentConfig:
     next_state_model: int = 0           # k >= 1: pi_g (acting, planning and the update's) reads V_g
                                         # k steps ahead through a linear model of the next state
                                         # fit on the buffer (`Agent.model_actions`); 0: off
+                                        # (True, as configs saved before it was a count, is 1)
     hindsight_bound: bool = False       # y_Q >= gamma^k where the row's own trajectory reached g
                                         # k steps on (`Agent.update`; both settings: the paper is
                                         # silent on it)
@@ -364,8 +365,8 @@ class Agent:
 
     def greedy_actions(self, x, qs=None):
         """pi_g(s) = argmax_a Q(s, a, g) (the members' mean) for rows x = inputs(s, g), from
-        their Q values `qs` if given; with cfg.next_state_model, once a model is fit, pi_g
-        read one step ahead (`model_actions`); with cfg.policy_head argmax_a pi(a | s, g)."""
+        their Q values `qs` if given; with cfg.next_state_model = k, once a model is fit, pi_g
+        read k steps ahead (`model_actions`); with cfg.policy_head argmax_a pi(a | s, g)."""
         if self.pi is not None:
             return np.argmax(self.pi(x), axis=1)
         if self.cfg.next_state_model and self.model is not None:
@@ -475,7 +476,8 @@ class Agent:
         # (s, g) and (s', g) in one forward pass of 2B rows: the update is bound by the
         # number of NumPy calls, not by arithmetic.
         x = np.concatenate([self.inputs(s, g), self.inputs(s2, g)])
-        clip = np.minimum if cfg.clipped else lambda online, target: target  # Eq. 6; Eq. 5
+        eq5 = lambda online, target: target  # Eq. 5 reads the target network alone
+        clip = np.minimum if cfg.clipped else eq5  # Eq. 6; Eq. 5
 
         Q = Outputs(self.Qs, x)
         online, target_s2 = self.values(Q.online), self.values(Q.target_s2)
@@ -483,13 +485,13 @@ class Agent:
         # learn the values of the policy that reads them (with cfg.next_state_model its rule)
         pi = self.greedy_actions(x, online)
         if self.pi is not None:  # the head's a' maximises nothing: no overestimate for a min to cancel
-            a2, clip = pi[B:], lambda online, target: target
+            a2, clip = pi[B:], eq5
         else:
             a2 = pi[B:] if cfg.clipped else np.argmax(ensemble_mean(target_s2), axis=-1)  # a'
             if cfg.clipped and cfg.unclipped_terminal_goals and "terminal_goal" in batch:
-                eq5 = batch["terminal_goal"]
-                a2 = np.where(eq5, np.argmax(ensemble_mean(target_s2), axis=-1), a2)
-                clip = lambda online, target: np.where(eq5[:, None], target, np.minimum(online, target))
+                swapped = batch["terminal_goal"]
+                a2 = np.where(swapped, np.argmax(ensemble_mean(target_s2), axis=-1), a2)
+                clip = lambda online, target: np.where(swapped[:, None], target, np.minimum(online, target))
         if cfg.distance_bins:  # beyond the paper: y_Q as a distribution of T (SoRB)
             target = self.distance_target(Q, at(online[:, B:], a2), at(target_s2, a2), a2,
                                           r_g == 1, batch["terminated"])

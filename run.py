@@ -666,11 +666,11 @@ def draw_figures(table, out, env_name, settings=None):
         if len(present) > 10:  # beyond the default cycle's 10 colours, none repeats
             ax.set_prop_cycle(color=_pyplot().cm.tab20.colors)
         for method, metric, label in present:
-            if method == "planner" and "TD3" in label and head:
-                label = label.replace(" with TD3 correction", "").replace("with TD3", "UVFA")
-                label += f", pi_g a policy head (K = {head})"
-            elif method == "planner" and "TD3" in label and ahead:
-                label += f", pi_g read {int(ahead)} step{'s' if ahead > 1 else ''} ahead"
+            if method == "planner" and "TD3" in label and (head or ahead):
+                if head:  # its targets take no min
+                    label = label.replace(" with TD3 correction", "").replace("with TD3", "UVFA")
+                label += (f", pi_g a policy head (K = {head})" if head
+                          else f", pi_g read {int(ahead)} step{'s' if ahead > 1 else ''} ahead")
             x, mean, lo, hi = _curve(table[(method, metric)])
             span += [x[0], x[-1]]
             line, = ax.plot(x, mean, "--" if metric.endswith("_est") else "-",
